@@ -1,0 +1,185 @@
+"""The quadrotor task env: pure `reset(key) → state` and `step(state, a^p, …) → state` (brax/Playground style).
+
+`EnvState` carries everything (MJX data, controller state, the episode's drone and α, the executed action
+ā_{t−1}, counters, metrics); one env is unbatched — vmap it. Episodes end in termination (failure: no
+bootstrap, remaining steps earn 0) or truncation (time limit: bootstrap); `step` then auto-resets with a newly
+drawn drone, and keeps the pre-reset observation in `final_obs`/`final_priv` so a learner can bootstrap it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from reforma_jax.sim import control as C
+from reforma_jax.sim import params as P
+from reforma_jax.sim import quadrotor as Q
+from reforma_jax.tasks import disturbances as D
+from reforma_jax.tasks import gate as G
+from reforma_jax.tasks.hover import REWARDS
+
+STATE_DIM = 16  # pos 3, quat 4 (w x y z), rpy 3, vel 3 (world), ang vel 3 (world): paper §IV-A
+ACT_DIM = 4
+OBS_DIM = STATE_DIM + ACT_DIM  # the policy sees (s_t, ā_{t−1})
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """A task as data. Use `reforma_jax.tasks.make(name, **overrides)`; fields are validated here."""
+
+    name: str
+    target: tuple[float, float, float]
+    start_center: tuple[float, float, float]
+    start_halfwidth: float  # start = start_center + U(−h, h)³, at rest
+    episode_s: float = 10.0
+    reward: str = "distance"  # key of tasks.hover.REWARDS
+    gate: bool = False
+    sim: Q.SimConfig = Q.SimConfig()
+    ranges: P.Ranges = P.Ranges()
+    randomize: bool = True  # False: every episode flies the nominal CF2X
+    alpha_range: tuple[float, float] = (0.0, 0.0)  # per-episode α ~ U(range) (REFORMA); fixed α: (a, a)
+    alpha_norm: float = 1.0  # α scale of the privileged vector e_t (e_α = 2 α / alpha_norm − 1)
+    xy_limit: float = 1.5  # |x|, |y| > 1.5 m fails
+    z_max: float = 2.0
+    z_min: float = 0.02  # ground
+    tilt_limit: float = 1.0  # |roll|, |pitch| > 1 rad fails
+
+    def __post_init__(self):
+        if self.reward not in REWARDS:
+            raise ValueError(f"unknown reward {self.reward!r}; valid: {', '.join(REWARDS)}")
+        if not self.episode_s > 0:
+            raise ValueError(f"episode_s must be > 0, got {self.episode_s}")
+        lo, hi = self.alpha_range
+        if not (0.0 <= lo <= hi <= 1.0):
+            raise ValueError(f"alpha_range must satisfy 0 <= min <= max <= 1, got {self.alpha_range}")
+        if not self.alpha_norm > 0:
+            raise ValueError(f"alpha_norm must be > 0, got {self.alpha_norm}")
+        if not self.start_halfwidth >= 0:
+            raise ValueError(f"start_halfwidth must be >= 0, got {self.start_halfwidth}")
+
+    @property
+    def max_steps(self) -> int:
+        """T_max: policy steps per episode (10 s at 48 Hz = 480)."""
+        return int(round(self.episode_s * self.sim.ctrl_hz))
+
+
+@flax.struct.dataclass
+class EnvState:
+    data: mjx.Data
+    ctrl: C.ControllerState
+    params: P.DroneParams  # this episode's drone
+    alpha: jax.Array  # this episode's adversary strength (used when the step gets an adversary action)
+    key: jax.Array  # for the next reset and for disturbance noise
+    t: jax.Array  # policy steps taken in this episode
+    obs: jax.Array  # [OBS_DIM] (s_t, ā_{t−1})
+    priv: jax.Array  # [PRIV_DIM] e_t, privileged (critic and factor encoder only)
+    prev_state: jax.Array  # [STATE_DIM] s_{t−1} (= s_t at the episode start)
+    last_ap: jax.Array  # [4] a^p_{t−1} (the protagonist's own, undisturbed action)
+    last_action: jax.Array  # [4] ā_{t−1}, the executed (attacked) action
+    rpm: jax.Array  # [4] last motor command
+    reward: jax.Array
+    terminated: jax.Array  # failure this step
+    truncated: jax.Array  # time limit this step
+    final_obs: jax.Array  # obs before the auto-reset (= obs when not done)
+    final_priv: jax.Array
+    metrics: dict[str, jax.Array]  # episode_return (running), last_return (normalized, of the last finished)
+
+    @property
+    def done(self) -> jax.Array:
+        return self.terminated | self.truncated
+
+
+def state_vector(kin: Q.Kinematics) -> jax.Array:
+    """s_t ∈ R^16 of the paper (§IV-A)."""
+    return jnp.concatenate([kin.pos, kin.quat, kin.rpy, kin.vel, kin.ang_vel]).astype(jnp.float32)
+
+
+class Env:
+    """A task bound to its compiled-once MJX model. Methods are pure; vmap them over envs."""
+
+    def __init__(self, cfg: TaskConfig):
+        self.cfg = cfg
+        self.mx = Q.load_mjx_model(cfg.sim.physics_hz)
+        self.data0 = mjx.make_data(self.mx)
+        self.target = jnp.asarray(cfg.target, jnp.float32)
+        self.gate = G.gate_geometry() if cfg.gate else None
+        self.reward_fn = REWARDS[cfg.reward]
+
+    # --- reset ------------------------------------------------------------------------------------------
+    def reset(self, key: jax.Array) -> EnvState:
+        cfg = self.cfg
+        k_par, k_pos, k_alpha, k_next = jax.random.split(key, 4)
+        params = P.sample_params(k_par, cfg.ranges if cfg.randomize else P.Ranges.nominal())
+        alpha = jax.random.uniform(k_alpha, (), minval=cfg.alpha_range[0], maxval=cfg.alpha_range[1])
+        h = cfg.start_halfwidth
+        pos = jnp.asarray(cfg.start_center, jnp.float32) + jax.random.uniform(k_pos, (3,), minval=-h, maxval=h)
+        data = self.data0.replace(qpos=jnp.concatenate([pos, jnp.array([1.0, 0.0, 0.0, 0.0])]),
+                                  qvel=jnp.zeros_like(self.data0.qvel))
+        kin = Q.kinematics(data)
+        s = state_vector(kin)
+        zero4 = jnp.zeros(ACT_DIM, jnp.float32)
+        obs = jnp.concatenate([s, zero4])
+        priv = P.privileged_vector(params, alpha, cfg.ranges, cfg.alpha_norm)
+        f0 = jnp.float32(0.0)
+        return EnvState(
+            data=data, ctrl=C.init_controller(kin.rpy), params=params, alpha=alpha, key=k_next,
+            t=jnp.int32(0), obs=obs, priv=priv, prev_state=s, last_ap=zero4, last_action=zero4,
+            rpm=jnp.zeros(4, jnp.float32), reward=f0, terminated=jnp.bool_(False), truncated=jnp.bool_(False),
+            final_obs=obs, final_priv=priv, metrics={"episode_return": f0, "last_return": f0},
+        )
+
+    # --- step -------------------------------------------------------------------------------------------
+    def step(
+        self, state: EnvState, action: jax.Array, adv_action: jax.Array | None = None,
+        alpha: jax.Array | None = None, disturbance: D.Disturbance | None = None,
+    ) -> EnvState:
+        """One policy step with the protagonist action a^p ∈ [−1, 1]^4.
+
+        adv_action: the adversary's a^a (mixed with α by eq. 2; α = `alpha` or, if None, the episode's α).
+        disturbance: an evaluation disturbance applied to a^p before mixing (none by default).
+        """
+        cfg = self.cfg
+        key, k_dist = jax.random.split(state.key)
+        a_p = jnp.asarray(action, jnp.float32)
+        a_exec = a_p if disturbance is None else D.disturb(a_p, disturbance, k_dist)
+        if adv_action is not None:
+            a_exec = D.nr_mdp_mix(a_exec, adv_action, state.alpha if alpha is None else alpha)
+
+        prev_pos = state.data.qpos[:3]
+        mx = Q.with_params(self.mx, state.params)
+        data, ctrl, rpm = Q.fly(cfg.sim, mx, state.data, state.ctrl, state.params, a_exec)
+        kin = Q.kinematics(data)
+        s = state_vector(kin)
+
+        failed = (jnp.abs(kin.pos[0]) > cfg.xy_limit) | (jnp.abs(kin.pos[1]) > cfg.xy_limit)
+        failed |= (kin.pos[2] > cfg.z_max) | (kin.pos[2] < cfg.z_min)
+        failed |= (jnp.abs(kin.rpy[0]) > cfg.tilt_limit) | (jnp.abs(kin.rpy[1]) > cfg.tilt_limit)
+        failed |= ~jnp.all(jnp.isfinite(s))
+        if self.gate is not None:
+            failed |= G.gate_failure(prev_pos, kin.pos, state.params.arm, self.gate)
+        t = state.t + 1
+        truncated = (t >= cfg.max_steps) & ~failed
+        reward = jnp.where(failed, 0.0, self.reward_fn(kin.pos, self.target))
+        ep_return = state.metrics["episode_return"] + reward
+        done = failed | truncated
+
+        obs = jnp.concatenate([s, a_exec])
+        stepped = state.replace(
+            data=data, ctrl=ctrl, key=key, t=t, obs=obs, prev_state=state.obs[:STATE_DIM],
+            last_ap=a_p, last_action=a_exec, rpm=rpm, reward=reward, terminated=failed, truncated=truncated,
+            final_obs=obs, final_priv=state.priv,
+            metrics={"episode_return": ep_return,
+                     "last_return": jnp.where(done, ep_return / cfg.max_steps, state.metrics["last_return"])},
+        )
+        # Auto-reset: a new drone, start and α; keep this step's reward/flags and the pre-reset observation.
+        fresh = self.reset(key)
+        fresh = fresh.replace(
+            reward=reward, terminated=failed, truncated=truncated, final_obs=obs, final_priv=state.priv,
+            metrics={"episode_return": jnp.float32(0.0), "last_return": stepped.metrics["last_return"]},
+        )
+        return jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
+

@@ -66,7 +66,10 @@ def load_mj_model(physics_hz: int = 240) -> mujoco.MjModel:
 
 @functools.cache
 def load_mjx_model(physics_hz: int = 240) -> mjx.Model:
-    return mjx.put_model(load_mj_model(physics_hz))
+    """The MJX model (cached). Built eagerly even when first asked for inside a trace, so the cache holds
+    concrete arrays, never tracers."""
+    with jax.ensure_compile_time_eval():
+        return mjx.put_model(load_mj_model(physics_hz))
 
 
 def drone_body_id() -> int:

@@ -1,0 +1,184 @@
+"""Actor-critic networks for PPO: tanh-squashed Gaussian actor, asymmetric critic, obs normalizer.
+
+Everything is a pure function of an `ACParams` pytree so that a herd of learners is just a stacked
+`ACParams` (``jax.vmap(lambda k: init_params(k, ...))(keys)``).
+
+Shapes: ``obs`` is ``[..., obs_dim]``, ``priv`` is ``[..., priv_dim]`` (``priv_dim`` may be 0), actions and
+raw (pre-tanh) samples are ``[..., act_dim]``; any number of leading batch dims is allowed.
+"""
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from brax.training.acme import running_statistics
+from flax import struct
+
+Params = Any  # a flax variables dict: {'params': {...}}
+_LOG_2PI = math.log(2.0 * math.pi)
+_LOG_2 = math.log(2.0)
+
+
+@struct.dataclass
+class NetworkConfig:
+    """Static (hashable, leafless) architecture config; safe as a jit/vmap argument."""
+
+    actor_hidden: tuple[int, ...] = struct.field(pytree_node=False, default=(64, 64))
+    critic_hidden: tuple[int, ...] = struct.field(pytree_node=False, default=(128, 128))
+    init_log_std: float = struct.field(pytree_node=False, default=-0.5)
+    # Normalized obs are clipped to +-obs_clip so rare outliers cannot blow up the tanh MLPs.
+    obs_clip: float = struct.field(pytree_node=False, default=10.0)
+    # Floor on the normalizer std: a (near-)constant obs feature would otherwise get std=1e-6 (brax's
+    # default floor) and float rounding in its mean would be amplified by 1e6.
+    obs_std_min: float = struct.field(pytree_node=False, default=1e-2)
+
+
+class MLP(nn.Module):
+    """tanh MLP; orthogonal init (gain sqrt 2 hidden, `out_scale` on the last layer), zero biases."""
+
+    hidden: Sequence[int]
+    out_dim: int
+    out_scale: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for h in self.hidden:
+            x = nn.Dense(h, kernel_init=nn.initializers.orthogonal(math.sqrt(2.0)),
+                         bias_init=nn.initializers.zeros_init())(x)
+            x = jnp.tanh(x)
+        return nn.Dense(self.out_dim, kernel_init=nn.initializers.orthogonal(self.out_scale),
+                        bias_init=nn.initializers.zeros_init())(x)
+
+
+class Actor(nn.Module):
+    """obs [..., obs_dim] -> (mean [..., act_dim], log_std [act_dim]); log_std is state independent."""
+
+    hidden: Sequence[int]
+    act_dim: int
+    init_log_std: float
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        # Small output gain: the initial policy is ~N(0, std) in every state, i.e. unbiased actions.
+        mean = MLP(self.hidden, self.act_dim, out_scale=0.01, name="mlp")(obs)
+        log_std = self.param("log_std", nn.initializers.constant(self.init_log_std), (self.act_dim,))
+        return mean, log_std
+
+
+class Critic(nn.Module):
+    """concat(obs, priv) [..., obs_dim + priv_dim] -> value [...]."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return MLP(self.hidden, 1, out_scale=1.0, name="mlp")(x)[..., 0]
+
+
+@struct.dataclass
+class ACParams:
+    """Actor/critic variables plus the actor-obs normalizer state (the latter is not trained by SGD)."""
+
+    actor: Params
+    critic: Params
+    obs_norm: running_statistics.RunningStatisticsState
+    # Static: the architecture travels with the params so the apply functions need no config argument.
+    cfg: NetworkConfig = struct.field(pytree_node=False)
+
+
+def _actor(cfg: NetworkConfig, act_dim: int) -> Actor:
+    return Actor(tuple(cfg.actor_hidden), act_dim, cfg.init_log_std)
+
+
+def _critic(cfg: NetworkConfig) -> Critic:
+    return Critic(tuple(cfg.critic_hidden))
+
+
+def init_params(key: jax.Array, obs_dim: int, priv_dim: int, act_dim: int,
+                cfg: NetworkConfig | None = None) -> ACParams:
+    """Fresh parameters and an identity obs normalizer (mean 0, std 1). Vmappable over `key`."""
+    cfg = NetworkConfig() if cfg is None else cfg
+    k_actor, k_critic = jax.random.split(key)
+    actor = _actor(cfg, act_dim).init(k_actor, jnp.zeros((obs_dim,)))
+    critic = _critic(cfg).init(k_critic, jnp.zeros((obs_dim + priv_dim,)))
+    obs_norm = running_statistics.init_state(jnp.zeros((obs_dim,), jnp.float32))
+    return ACParams(actor=actor, critic=critic, obs_norm=obs_norm, cfg=cfg)
+
+
+def normalize_obs(params: ACParams, obs: jax.Array) -> jax.Array:
+    """obs [..., obs_dim] -> normalized, clipped obs [..., obs_dim]."""
+    return running_statistics.normalize(obs, params.obs_norm, max_abs_value=params.cfg.obs_clip)
+
+
+def update_obs_norm(params: ACParams, obs: jax.Array) -> ACParams:
+    """Welford update of the normalizer with a batch obs [..., obs_dim] (all leading dims are batch)."""
+    obs_norm = running_statistics.update(params.obs_norm, obs, std_min_value=params.cfg.obs_std_min)
+    return params.replace(obs_norm=obs_norm)
+
+
+def _dist(params: ACParams, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    act_dim = params.actor["params"]["log_std"].shape[-1]
+    mean, log_std = _actor(params.cfg, act_dim).apply(params.actor, normalize_obs(params, obs))
+    return mean, jnp.broadcast_to(log_std, mean.shape)
+
+
+def _log_prob_from_dist(mean: jax.Array, log_std: jax.Array, raw: jax.Array) -> jax.Array:
+    z = (raw - mean) * jnp.exp(-log_std)
+    base = jnp.sum(-0.5 * jnp.square(z) - log_std - 0.5 * _LOG_2PI, axis=-1)
+    # log|d tanh(u)/du| = log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u)); exact and finite for any u,
+    # unlike log(1 - tanh(u)^2 + eps) which saturates for |u| >~ 9 (float32).
+    log_det = jnp.sum(2.0 * (_LOG_2 - raw - jax.nn.softplus(-2.0 * raw)), axis=-1)
+    return base - log_det
+
+
+def sample_action(params: ACParams, obs: jax.Array,
+                  key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Sample from the tanh-Gaussian policy.
+
+    Args:
+      params: actor-critic parameters (unstacked; vmap for a herd).
+      obs: [..., obs_dim] raw (unnormalized) actor observation.
+      key: PRNG key.
+
+    Returns:
+      action [..., act_dim] in [-1, 1], raw pre-tanh sample [..., act_dim], log_prob [...] of `action`
+      under the squashed distribution (tanh Jacobian included). Store `raw` for PPO: recomputing the
+      log-prob from atanh(action) is ill-conditioned near +-1.
+    """
+    mean, log_std = _dist(params, obs)
+    # Drawn flat and reshaped: same distribution, but XLA:CPU compiles threefry over a small odd minor dim
+    # (e.g. [B, 3]) many times slower than over a flat vector.
+    noise = jax.random.normal(key, (math.prod(mean.shape),), mean.dtype).reshape(mean.shape)
+    raw = mean + jnp.exp(log_std) * noise
+    return jnp.tanh(raw), raw, _log_prob_from_dist(mean, log_std, raw)
+
+
+def deterministic_action(params: ACParams, obs: jax.Array) -> jax.Array:
+    """obs [..., obs_dim] -> tanh(mean) [..., act_dim] (the mode of the base Gaussian, squashed)."""
+    mean, _ = _dist(params, obs)
+    return jnp.tanh(mean)
+
+
+def log_prob(params: ACParams, obs: jax.Array, raw: jax.Array) -> jax.Array:
+    """Squashed-distribution log-prob [...] of tanh(raw), raw [..., act_dim] the pre-tanh sample."""
+    mean, log_std = _dist(params, obs)
+    return _log_prob_from_dist(mean, log_std, raw)
+
+
+def entropy(params: ACParams, obs: jax.Array) -> jax.Array:
+    """Entropy [...] of the *base* (pre-tanh) Gaussian.
+
+    The tanh-Gaussian entropy has no closed form; the base entropy (which only depends on log_std) is
+    the usual surrogate for the entropy bonus and for monitoring the exploration noise.
+    """
+    log_std = params.actor["params"]["log_std"]
+    return jnp.broadcast_to(jnp.sum(log_std + 0.5 * (1.0 + _LOG_2PI)), obs.shape[:-1])
+
+
+def value(params: ACParams, obs: jax.Array, priv: jax.Array) -> jax.Array:
+    """V(obs, priv) [...]: obs [..., obs_dim] is normalized, priv [..., priv_dim] is used as is."""
+    x = jnp.concatenate([normalize_obs(params, obs), priv.astype(obs.dtype)], axis=-1)
+    return _critic(params.cfg).apply(params.critic, x)

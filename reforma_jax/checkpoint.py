@@ -34,6 +34,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 import shutil
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -94,8 +95,19 @@ def _key_impl_name(key: jax.Array, path: str) -> str:
     return impl
 
 
+def _is_empty(leaf: Any) -> bool:
+    # Orbax refuses zero-size arrays (MJX data has several, e.g. `act` of a model without actuators):
+    # they are stored as a placeholder and rebuilt from the manifest's shape and dtype.
+    return hasattr(leaf, "shape") and hasattr(leaf, "dtype") and math.prod(leaf.shape) == 0
+
+
+_EMPTY = np.zeros((), np.int8)  # placeholder written for a zero-size leaf
+
+
 def _to_saveable(leaf: Any) -> Any:
-    """Typed keys -> their uint32 key data; everything else as is."""
+    """Typed keys -> their uint32 key data; zero-size arrays -> a placeholder; everything else as is."""
+    if _is_empty(leaf):
+        return _EMPTY
     return jax.random.key_data(leaf) if _is_typed_key(leaf) else leaf
 
 
@@ -117,6 +129,8 @@ def _abstract_leaf(leaf: Any) -> Any:
         data = jax.random.key_data(leaf) if isinstance(leaf, jax.Array) else jax.eval_shape(
             jax.random.key_data, leaf)
         return ocp.utils.to_shape_dtype_struct(data)
+    if _is_empty(leaf):
+        return ocp.utils.to_shape_dtype_struct(_EMPTY)
     if isinstance(leaf, jax.ShapeDtypeStruct):
         return leaf
     return ocp.utils.to_shape_dtype_struct(leaf)
@@ -163,8 +177,10 @@ def _decode(restored: Any, template: Any, saved: list[dict[str, Any]], where: st
     leaves = jax.tree.leaves(restored)
     if len(leaves) != len(saved):
         raise CheckpointError(f"restored {len(leaves)} leaves, manifest lists {len(saved)}, in {where}")
+    empty = [math.prod(e["shape"]) == 0 for e in saved]
+    leaves = [jnp.zeros(e["shape"], e["dtype"]) if z else leaf for leaf, e, z in zip(leaves, saved, empty, strict=True)]
     host = jax.device_get(leaves)
-    bad = [e["path"] for e, data in zip(saved, host, strict=True) if _sha256(data) != e["sha256"]]
+    bad = [e["path"] for e, data, z in zip(saved, host, empty, strict=True) if not z and _sha256(data) != e["sha256"]]
     if bad:
         raise CheckpointError(f"checkpoint data is corrupt (checksum mismatch) in {where}: {_listing(bad)}")
     out = [jax.random.wrap_key_data(leaf, impl=e["key_impl"]) if e["key_impl"] else leaf

@@ -1,0 +1,150 @@
+"""Training configuration as locked data: presets by backend, `key=value` overrides, validation, JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+import jax
+
+from reforma_jax import tasks
+from reforma_jax.rl.ppo import PPOConfig
+
+METHODS = ("ppo",)  # rarl, rolah, reforma, reforma-n: see the open issues
+PLANNED_METHODS = ("rarl", "rolah", "reforma", "reforma-n")
+PPO_FIELDS = tuple(f.name for f in dataclasses.fields(PPOConfig))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    task: str = "hover"
+    method: str = "ppo"
+    controller: str = "parity"  # DESIGN §3: "parity" (the paper's environment) or "cascade"
+    seeds: int = 1  # independent runs, vmapped in one program
+    seed: int = 0  # base PRNG seed
+    total_steps: int = 10_000_000  # env steps per seed (rounded up to whole chunks)
+    num_envs: int = 256  # per seed
+    unroll: int = 32  # rollout length per iteration
+    iters_per_chunk: int = 10  # PPO iterations per compiled chunk (one host round-trip per chunk)
+    eval_every: int = 0  # chunks between deterministic evaluations (0: only at the end)
+    eval_episodes: int = 256
+    checkpoint_every: int = 10  # chunks between checkpoints
+    ppo: PPOConfig = PPOConfig()
+    task_overrides: tuple[tuple[str, Any], ...] = ()  # extra TaskConfig fields, e.g. (("ctrl_hz", 30),)
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            if self.method in PLANNED_METHODS:
+                raise ValueError(f"method {self.method!r} is not implemented yet; available: {', '.join(METHODS)}")
+            raise ValueError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
+        for name in ("seeds", "total_steps", "num_envs", "unroll", "iters_per_chunk", "eval_episodes",
+                     "checkpoint_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.eval_every < 0:
+            raise ValueError(f"eval-every must be >= 0, got {self.eval_every}")
+        batch = self.num_envs * self.unroll
+        if batch % self.ppo.num_minibatches:
+            raise ValueError(f"num_envs x unroll = {self.num_envs} x {self.unroll} = {batch} is not divisible by "
+                             f"num_minibatches = {self.ppo.num_minibatches}")
+        if not 0 < self.ppo.gamma <= 1 or not 0 <= self.ppo.gae_lambda <= 1:
+            raise ValueError(f"need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, got {self.ppo.gamma}, "
+                             f"{self.ppo.gae_lambda}")
+        if not self.ppo.lr > 0 or self.ppo.num_epochs < 1 or self.ppo.num_minibatches < 1:
+            raise ValueError("need lr > 0, num_epochs >= 1 and num_minibatches >= 1")
+        self.task_config()  # validates task, controller and overrides (clear ValueErrors)
+
+    def task_config(self) -> tasks.TaskConfig:
+        return tasks.task_config(self.task, controller=self.controller, **dict(self.task_overrides))
+
+    @property
+    def steps_per_iter(self) -> int:
+        return self.num_envs * self.unroll
+
+    @property
+    def num_chunks(self) -> int:
+        per_chunk = self.steps_per_iter * self.iters_per_chunk
+        return -(-self.total_steps // per_chunk)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["ppo"] = {n: getattr(self.ppo, n) for n in PPO_FIELDS}
+        d["task_overrides"] = dict(self.task_overrides)
+        return json.loads(json.dumps(d))  # tuples → lists: what a JSON round-trip gives
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        d = dict(d)
+        ppo = {k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("ppo", {}).items()}
+        d["task_overrides"] = tuple(sorted(_tuplify(d.get("task_overrides", {})).items()))
+        return cls(ppo=PPOConfig(**ppo), **d)
+
+
+def _tuplify(d: dict) -> dict:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+
+# Presets: the shape of the learner matters more than the physics on a GPU (DESIGN §9).
+PRESETS: dict[str, dict[str, Any]] = {
+    # One GPU: thousands of envs, large minibatches.
+    "gpu": dict(num_envs=4096, unroll=32, total_steps=30_000_000, iters_per_chunk=10, eval_episodes=1024,
+                ppo=dict(num_minibatches=8, num_epochs=4)),
+    # A 2-core CPU: finishes in about 15 min and still hovers (see README / BENCHMARKS.md).
+    "cpu": dict(num_envs=256, unroll=32, total_steps=6_000_000, iters_per_chunk=10, eval_episodes=256,
+                ppo=dict(num_minibatches=4, num_epochs=4)),
+    # Tests and smoke runs.
+    "tiny": dict(num_envs=16, unroll=8, total_steps=1024, iters_per_chunk=2, eval_episodes=8,
+                 checkpoint_every=1, ppo=dict(num_minibatches=2, num_epochs=1, actor_hidden=(16, 16),
+                                              critic_hidden=(16, 16))),
+}
+
+
+def auto_preset() -> str:
+    return "cpu" if jax.default_backend() == "cpu" else "gpu"
+
+
+def parse_value(text: str) -> Any:
+    """'3e-4' → 3e-4, '64,64' → (64, 64), 'true' → True, else the string."""
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if "," in text:
+        return tuple(parse_value(t) for t in text.split(",") if t)
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def build_config(preset: str, overrides: dict[str, Any]) -> TrainConfig:
+    """Preset + overrides → validated TrainConfig. Override keys: TrainConfig fields, PPO fields
+    (`lr`, `ppo.lr`), or task fields (`task.ctrl_hz`, `task.episode_s`, ...). Unknown keys are a ValueError."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
+    base = dict(PRESETS[preset])
+    ppo = dict(base.pop("ppo", {}))
+    task_over: dict[str, Any] = {}
+    top = {f.name for f in dataclasses.fields(TrainConfig)} - {"ppo", "task_overrides"}
+    for key, val in overrides.items():
+        k = key.replace("-", "_")
+        if k.startswith("ppo."):
+            k = k[4:]
+            if k not in PPO_FIELDS:
+                raise ValueError(f"unknown PPO option {key!r}; valid: {', '.join(PPO_FIELDS)}")
+            ppo[k] = val
+        elif k.startswith("task."):
+            task_over[k[5:]] = val
+        elif k in top:
+            base[k] = val
+        elif k in PPO_FIELDS:
+            ppo[k] = val
+        else:
+            raise ValueError(f"unknown option {key!r}; valid: {', '.join(sorted(top))}, PPO fields "
+                             f"({', '.join(PPO_FIELDS)}) or task.<field>")
+    for k in ("actor_hidden", "critic_hidden"):
+        if isinstance(ppo.get(k), int):
+            ppo[k] = (ppo[k],)
+    return TrainConfig(ppo=PPOConfig(**ppo), task_overrides=tuple(sorted(task_over.items())), **base)

@@ -91,7 +91,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "gpu": dict(num_envs=4096, unroll=32, total_steps=30_000_000, iters_per_chunk=10, eval_episodes=1024,
                 ppo=dict(num_minibatches=8, num_epochs=4)),
     # A 2-core CPU: finishes in about 15 min and still hovers (see README / BENCHMARKS.md).
-    "cpu": dict(num_envs=256, unroll=32, total_steps=6_000_000, iters_per_chunk=10, eval_episodes=256,
+    "cpu": dict(num_envs=256, unroll=32, total_steps=8_000_000, iters_per_chunk=10, eval_episodes=256,
                 ppo=dict(num_minibatches=4, num_epochs=4)),
     # Tests and smoke runs.
     "tiny": dict(num_envs=16, unroll=8, total_steps=1024, iters_per_chunk=2, eval_episodes=8,

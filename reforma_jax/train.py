@@ -87,6 +87,11 @@ def make_train(cfg: TrainConfig) -> Trainer:
     return Trainer(cfg=cfg, env=env, init=init, chunk=chunk, evaluate=evaluate)
 
 
+def seed_keys_for(cfg: TrainConfig) -> jax.Array:
+    """Seed i of a run uses PRNGKey(cfg.seed + i): a vmapped run's seed i equals a single run with --seed i."""
+    return jax.vmap(jax.random.PRNGKey)(jnp.arange(cfg.seeds) + cfg.seed)
+
+
 def versions() -> dict[str, Any]:
     out: dict[str, Any] = {"python": platform.python_version()}
     for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint", "numpy"):
@@ -138,7 +143,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     ckpt_dir = run_dir / "checkpoints"
     t_start = time.perf_counter()
     trainer = make_train(cfg)
-    seed_keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
+    seed_keys = seed_keys_for(cfg)
     init_all = jax.jit(jax.vmap(trainer.init))
     chunk_all = jax.jit(jax.vmap(trainer.chunk), donate_argnums=0)
     eval_keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)

@@ -1,0 +1,78 @@
+"""End-to-end PPO benchmarks (issue 3), one script so they share one device session:
+
+  A. hover, 1 seed, GPU preset, deterministic evaluation after every chunk: wall time (compile included) until
+     the normalized return reaches 0.88 without disturbance, with Table I randomization, parity environment.
+  B. hover, 10 vmapped seeds, same per-seed budget: cost of 10 seeds vs 1 (train time ratio), final returns.
+  C. gate, 10 vmapped seeds: final returns and learning curve.
+
+    PYTHONUNBUFFERED=1 python experiments/bench_train.py [--steps 3e7] [--out DIR]
+
+Writes every run directory (metrics.jsonl, evals.json, learning_curve.png, summary.json) under --out and prints a
+markdown table last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+from pathlib import Path
+
+import jax
+
+from reforma_jax.config import build_config, parse_value
+from reforma_jax.train import run, versions
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=float, default=3e7, help="env steps per seed")
+    ap.add_argument("--preset", default="gpu")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--tasks", default="hover,gate")
+    ap.add_argument("--out", default=os.environ.get("OUT", "bench_out"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    args = ap.parse_args()
+    out = Path(args.out)
+    extra = {k: parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    results = {"versions": versions(), "runs": {}}
+
+    def go(name, **over):
+        cfg = build_config(args.preset, {"total_steps": int(args.steps), **extra, **over})
+        d = out / name
+        shutil.rmtree(d, ignore_errors=True)
+        s = run(cfg, d, progress=False)
+        evals = json.loads((d / "evals.json").read_text())
+        s["evals"] = evals
+        results["runs"][name] = s
+        (out / "bench_train.json").write_text(json.dumps(results, indent=2))
+        print(name, {k: v for k, v in s.items() if k not in ("evals", "normalized_return_per_seed")}, flush=True)
+        return s
+
+    a = go("hover_1seed_eval", task="hover", seeds=1, eval_every=1)
+    hit = next((e for e in a["evals"] if e["return_per_seed"][0] >= 0.88), None)
+    b = go(f"hover_{args.seeds}seeds", task="hover", seeds=args.seeds)
+    c = go(f"gate_{args.seeds}seeds", task="gate", seeds=args.seeds) if "gate" in args.tasks else None
+
+    print(f"\ndevice: {jax.devices()[0].device_kind}; jax {jax.__version__}; preset {args.preset}; "
+          f"{int(args.steps):,} env steps/seed")
+    print("| run | seeds | env steps/s (all seeds) | train s | compile s | wall s | normalized return |")
+    print("|---|---|---|---|---|---|---|")
+    for name, s in results["runs"].items():
+        print(f"| {name} | {s['seeds']} | {s['env_steps_per_s']:.3g} | {s['train_s']:.1f} | {s['compile_s']:.1f} | "
+              f"{s['wall_s']:.1f} | {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} |")
+    if hit:
+        print(f"hover reaches 0.88 (deterministic eval, {a['eval_episodes']} episodes) after {hit['env_steps']:,} "
+              f"env steps: {hit['train_s']:.1f} s of compile + training ({hit['wall_s']:.1f} s wall incl. evals)")
+    else:
+        print("hover did not reach 0.88 within the budget; evals:", [round(e["return_per_seed"][0], 3)
+                                                                      for e in a["evals"]])
+    ratio = b["train_s"] / a["train_s"]
+    print(f"{args.seeds} seeds vs 1 seed, same per-seed steps: train time ratio {ratio:.2f} (evals excluded)")
+    if c:
+        print(f"gate: {c['normalized_return_mean']:.3f} ± {c['normalized_return_std']:.3f}")
+
+
+if __name__ == "__main__":
+    main()

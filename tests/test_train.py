@@ -1,0 +1,120 @@
+"""The trainer: CLI validation, vmapped seeds, checkpoint/resume equality, and a tiny run that learns to hover."""
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reforma_jax import checkpoint, train
+from reforma_jax.config import build_config
+from reforma_jax.policy import act_fn, load_policy
+from reforma_jax.rl import rollout
+
+
+def _tiny(**over):
+    return build_config("tiny", over)
+
+
+# --- CLI ------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, msg", [
+    (["hover", "--steps", "-5"], "--steps must be a positive"),
+    (["hover", "--num-envs", "0"], "num-envs must be >= 1"),
+    (["hover", "--num-envs", "15", "--preset", "tiny"], "not divisible by num_minibatches"),
+    (["hover", "--method", "sac"], "unknown method 'sac'; valid: ppo"),
+    (["hover", "--method", "rolah"], "not implemented yet"),
+    (["hovr"], "unknown task 'hovr'; valid: hover, gate, hover-takeoff"),
+    (["hover", "--controller", "pid"], "unknown controller mode"),
+    (["hover", "--set", "lr=-1"], "lr > 0"),
+    (["hover", "--set", "warp_speed=9"], "unknown option 'warp_speed'"),
+    (["hover", "--seeds", "0"], "seeds must be >= 1"),
+])
+def test_bad_cli_input_is_a_clear_error(argv, msg, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert msg in err and "Traceback" not in err
+
+
+def test_bad_cli_input_subprocess_no_traceback(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "reforma_jax.train", "hover", "--steps", "-1"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "--steps must be a positive" in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run([sys.executable, "-m", "reforma_jax.train", "hover", "--resume", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "not a run directory" in p.stderr and "Traceback" not in p.stderr
+
+
+# --- seeds ----------------------------------------------------------------------------------------------------
+def test_vmapped_seeds_differ_and_equal_single_seed_runs():
+    cfg2 = _tiny(seeds=2)
+    tr = train.make_train(cfg2)
+    chunk = jax.jit(jax.vmap(tr.chunk))
+    carry2, m2 = chunk(jax.jit(jax.vmap(tr.init))(train.seed_keys_for(cfg2)))
+    p2 = carry2.learner.params.actor
+    leaves = jax.tree.leaves(p2)
+    assert any(not np.allclose(x[0], x[1]) for x in leaves)  # the two seeds differ
+    for i in range(2):
+        cfg1 = _tiny(seeds=1, seed=i)
+        carry1, m1 = chunk(jax.jit(jax.vmap(tr.init))(train.seed_keys_for(cfg1)))
+        for a, b in zip(jax.tree.leaves(carry1.learner.params.actor), leaves, strict=True):
+            np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[i]), rtol=2e-4, atol=2e-6)
+        np.testing.assert_allclose(np.asarray(m1["reward"][0]), np.asarray(m2["reward"][i]), rtol=1e-4)
+
+
+# --- checkpoints and resume ----------------------------------------------------------------------------------
+def _final_state(run_dir, cfg):
+    template = jax.jit(jax.vmap(train.make_train(cfg).init))(train.seed_keys_for(cfg))
+    state, saved_cfg, step = checkpoint.restore(run_dir / "checkpoints", template)
+    return state, saved_cfg, step
+
+
+def test_resume_equals_uninterrupted_run_bit_for_bit(tmp_path):
+    cfg = _tiny(seeds=2)
+    full = train.run(cfg, tmp_path / "full", progress=False)
+    part = train.run(cfg, tmp_path / "part", progress=False, max_chunks=2)
+    assert part["interrupted"] and not full["interrupted"]
+    with pytest.raises(checkpoint.CheckpointError, match="already holds a run"):
+        train.run(cfg, tmp_path / "part", progress=False)
+    resumed = train.run(cfg, tmp_path / "part", progress=False, resume=True)
+    assert resumed["resumed_from_iteration"] == 2 * cfg.iters_per_chunk and not resumed["interrupted"]
+    a, cfg_a, step_a = _final_state(tmp_path / "full", cfg)
+    b, cfg_b, step_b = _final_state(tmp_path / "part", cfg)
+    assert step_a == step_b == cfg.num_chunks * cfg.iters_per_chunk and cfg_a == cfg_b == cfg.to_dict()
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert full["normalized_return_per_seed"] == resumed["normalized_return_per_seed"]
+    rows = [json.loads(r) for r in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == list(range(1, cfg.num_chunks * cfg.iters_per_chunk + 1))
+    for f in ("config.json", "versions.json", "learning_curve.png", "summary.json", "evals.json"):
+        assert (tmp_path / "full" / f).is_file(), f
+    # a mismatched config is refused with a clear error, not silently restarted
+    with pytest.raises(checkpoint.CheckpointError, match="num_envs"):
+        train.run(_tiny(seeds=2, num_envs=32), tmp_path / "part", progress=False, resume=True)
+    # the exported policy reproduces the trained policy's deterministic evaluation
+    params, meta = load_policy(tmp_path / "full" / "policy_seed1")
+    assert meta["task"] == "hover" and meta["obs_dim"] == 20
+    env = train.make_train(cfg).env
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
+    ret = jax.jit(lambda k: rollout.episode_returns(env, act_fn(params), k))(keys)
+    assert float(jnp.mean(ret)) == pytest.approx(full["normalized_return_per_seed"][1], abs=1e-5)
+
+
+# --- learning -------------------------------------------------------------------------------------------------
+def test_tiny_hover_run_learns(tmp_path):
+    """A small CPU run lifts the deterministic normalized return clearly above the untrained policy's."""
+    cfg = build_config("tiny", {"num_envs": 128, "unroll": 16, "total_steps": 800_000, "iters_per_chunk": 49,
+                                "eval_episodes": 64, "checkpoint_every": 100, "lr": 1e-3,
+                                "actor_hidden": (32, 32), "critic_hidden": (64, 64), "num_minibatches": 4,
+                                "num_epochs": 4})
+    tr = train.make_train(cfg)
+    keys = jax.random.split(jax.random.PRNGKey(7), cfg.eval_episodes)
+    untrained = jax.jit(lambda k: tr.evaluate(tr.init(jax.random.PRNGKey(0)).learner.params, k))(keys)
+    s = train.run(cfg, tmp_path / "learn", progress=False)
+    print(f"\nuntrained {float(untrained.mean()):.3f} → trained {s['normalized_return_mean']:.3f} "
+          f"after {s['env_steps_per_seed']:,} env steps ({s['wall_s']:.0f} s)")
+    assert s["normalized_return_mean"] > float(untrained.mean()) + 0.08

@@ -105,6 +105,9 @@ def init_params(key: jax.Array, obs_dim: int, priv_dim: int, act_dim: int,
     actor = _actor(cfg, act_dim).init(k_actor, jnp.zeros((obs_dim,)))
     critic = _critic(cfg).init(k_critic, jnp.zeros((obs_dim + priv_dim,)))
     obs_norm = running_statistics.init_state(jnp.zeros((obs_dim,), jnp.float32))
+    # brax leaves `std_eps` a float64 scalar outside jit; make every float leaf float32, as after `update`.
+    obs_norm = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+                            else x, obs_norm)
     return ACParams(actor=actor, critic=critic, obs_norm=obs_norm, cfg=cfg)
 
 

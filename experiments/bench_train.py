@@ -33,6 +33,7 @@ def main() -> None:
     ap.add_argument("--tasks", default="hover,gate")
     ap.add_argument("--out", default=os.environ.get("OUT", "bench_out"))
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--rolah", action="store_true", help="also ROLAH on hover, 1 seed, same budget (issue 4)")
     args = ap.parse_args()
     out = Path(args.out)
     extra = {k: parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
@@ -54,6 +55,7 @@ def main() -> None:
     hit = next((e for e in a["evals"] if e["return_per_seed"][0] >= 0.88), None)
     b = go(f"hover_{args.seeds}seeds", task="hover", seeds=args.seeds)
     c = go(f"gate_{args.seeds}seeds", task="gate", seeds=args.seeds) if "gate" in args.tasks else None
+    r = go("hover_rolah_1seed", task="hover", seeds=1, method="rolah", eval_every=1) if args.rolah else None
 
     print(f"\ndevice: {jax.devices()[0].device_kind}; jax {jax.__version__}; preset {args.preset}; "
           f"{int(args.steps):,} env steps/seed")
@@ -72,6 +74,9 @@ def main() -> None:
     print(f"{args.seeds} seeds vs 1 seed, same per-seed steps: train time ratio {ratio:.2f} (evals excluded)")
     if c:
         print(f"gate: {c['normalized_return_mean']:.3f} ± {c['normalized_return_std']:.3f}")
+    if r:
+        print(f"ROLAH vs PPO (hover, 1 seed, same protagonist budget): train time ratio "
+              f"{r['train_s'] / a['train_s']:.2f}, wall ratio {r['wall_s'] / a['wall_s']:.2f}")
 
 
 if __name__ == "__main__":

@@ -9,10 +9,17 @@ from typing import Any
 import jax
 
 from reforma_jax import tasks
+from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rl.ppo import PPOConfig
 
-METHODS = ("ppo",)  # rarl, rolah, reforma, reforma-n: see the open issues
-PLANNED_METHODS = ("rarl", "rolah", "reforma", "reforma-n")
+METHODS = ("ppo", "rarl", "rolah")
+PLANNED_METHODS = ("reforma", "reforma-n")  # see the open issues
+# Herd defaults per method (DESIGN §7): (herd size m, worst k). PPO has no adversary.
+HERD_DEFAULTS = {"ppo": (0, 0), "rarl": (1, 1), "rolah": (10, "30%")}
+# α_train (DESIGN §6). PROVISIONAL until experiments/calibrate_alpha.py has been run on a GPU and its result
+# committed to experiments/results/alpha_calibration.json: DESIGN's one-seed probe saw a learned adversary cut
+# trained PPO's hover return by 5 % at α = 0.2 and by 55 % at α = 0.5.
+ALPHA_TRAIN = 0.3
 PPO_FIELDS = tuple(f.name for f in dataclasses.fields(PPOConfig))
 
 
@@ -30,6 +37,11 @@ class TrainConfig:
     eval_every: int = 0  # chunks between deterministic evaluations (0: only at the end)
     eval_episodes: int = 256
     checkpoint_every: int = 10  # chunks between checkpoints
+    herd_size: int = 0  # m adversaries (0: none; rarl 1, rolah 10)
+    worst_k: int = 0  # k worst adversaries attack each iteration (paper eq. 3)
+    alpha: float = 0.0  # NR-MDP adversary strength (eq. 2), fixed for rarl/rolah
+    score_every: int = 10  # iterations between re-scoring the herd (must divide iters_per_chunk)
+    score_episodes: int = 32  # deterministic common-random-number episodes per adversary and scoring
     ppo: PPOConfig = PPOConfig()
     task_overrides: tuple[tuple[str, Any], ...] = ()  # extra TaskConfig fields, e.g. (("ctrl_hz", 30),)
 
@@ -42,6 +54,23 @@ class TrainConfig:
                      "checkpoint_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.method == "ppo" and self.herd_size:
+            raise ValueError("method ppo has no adversaries: use --method rarl or rolah for a herd")
+        if self.method != "ppo":
+            if self.herd_size < 1:
+                raise ValueError(f"herd-size must be >= 1, got {self.herd_size}")
+            if not 1 <= self.worst_k <= self.herd_size:
+                raise ValueError(f"worst-k must satisfy 1 <= k <= herd-size = {self.herd_size}, got {self.worst_k}")
+            if self.num_envs % self.worst_k:
+                raise ValueError(f"num-envs = {self.num_envs} must be divisible by worst-k = {self.worst_k} "
+                                 "(each of the k attacking adversaries gets an equal group of envs)")
+            if self.iters_per_chunk % self.score_every:
+                raise ValueError(f"score-every = {self.score_every} must divide iters-per-chunk = "
+                                 f"{self.iters_per_chunk}")
+            if self.score_episodes < 1 or self.score_every < 1:
+                raise ValueError("score-every and score-episodes must be >= 1")
+        if not 0.0 <= self.alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {self.alpha}")
         if self.eval_every < 0:
             raise ValueError(f"eval-every must be >= 0, got {self.eval_every}")
         batch = self.num_envs * self.unroll
@@ -56,7 +85,15 @@ class TrainConfig:
         self.task_config()  # validates task, controller and overrides (clear ValueErrors)
 
     def task_config(self) -> tasks.TaskConfig:
-        return tasks.task_config(self.task, controller=self.controller, **dict(self.task_overrides))
+        over = dict(self.task_overrides)
+        if self.method in ("rarl", "rolah"):  # fixed α in every episode
+            over.setdefault("alpha_range", (self.alpha, self.alpha))
+            over.setdefault("alpha_norm", max(self.alpha, 1e-6))
+        return tasks.task_config(self.task, controller=self.controller, **over)
+
+    @property
+    def has_herd(self) -> bool:
+        return self.herd_size > 0
 
     @property
     def steps_per_iter(self) -> int:
@@ -95,8 +132,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                 ppo=dict(num_minibatches=4, num_epochs=4)),
     # Tests and smoke runs.
     "tiny": dict(num_envs=16, unroll=8, total_steps=1024, iters_per_chunk=2, eval_episodes=8,
-                 checkpoint_every=1, ppo=dict(num_minibatches=2, num_epochs=1, actor_hidden=(16, 16),
-                                              critic_hidden=(16, 16))),
+                 checkpoint_every=1, score_every=1, score_episodes=4,
+                 ppo=dict(num_minibatches=2, num_epochs=1, actor_hidden=(16, 16), critic_hidden=(16, 16))),
 }
 
 
@@ -144,6 +181,14 @@ def build_config(preset: str, overrides: dict[str, Any]) -> TrainConfig:
         else:
             raise ValueError(f"unknown option {key!r}; valid: {', '.join(sorted(top))}, PPO fields "
                              f"({', '.join(PPO_FIELDS)}) or task.<field>")
+    method = base.get("method", "ppo")
+    if method in HERD_DEFAULTS:
+        m_default, k_default = HERD_DEFAULTS[method]
+        base.setdefault("herd_size", m_default)
+        base.setdefault("worst_k", k_default)
+        if method != "ppo":
+            base.setdefault("alpha", ALPHA_TRAIN)
+    base["worst_k"] = parse_worst_k(base.get("worst_k", 0), int(base.get("herd_size", 0)))
     for k in ("actor_hidden", "critic_hidden"):
         if isinstance(ppo.get(k), int):
             ppo[k] = (ppo[k],)

@@ -11,6 +11,7 @@ vmapped over seeds, with the carry donated. The host loop around it only logs, e
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import platform
@@ -31,7 +32,7 @@ import numpy as np
 from reforma_jax import checkpoint, tasks
 from reforma_jax.config import PRESETS, TrainConfig, auto_preset, build_config, parse_value
 from reforma_jax.policy import export_policy
-from reforma_jax.rl import networks, ppo, rollout
+from reforma_jax.rl import herd, networks, ppo, rollout
 from reforma_jax.sim.params import PRIV_DIM
 
 
@@ -39,10 +40,13 @@ from reforma_jax.sim.params import PRIV_DIM
 class TrainCarry:
     """Everything one seed's training needs to continue: the whole run state that checkpoints hold."""
 
-    learner: ppo.TrainState
+    learner: ppo.TrainState  # the protagonist
     env_state: tasks.EnvState
     key: jax.Array
     iteration: jax.Array
+    herd: ppo.TrainState | None = None  # m adversaries stacked on a leading axis (rarl: m = 1)
+    worst: jax.Array | None = None  # [k] indices of the adversaries that attack now
+    scores: jax.Array | None = None  # [m] protagonist return against each adversary at the last scoring
 
 
 @dataclass(frozen=True)
@@ -59,16 +63,25 @@ class Trainer:
 
 def make_train(cfg: TrainConfig) -> Trainer:
     env = tasks.Env(cfg.task_config())
+    k = cfg.worst_k
 
     def init(key: jax.Array) -> TrainCarry:
-        k_net, k_env, k = jax.random.split(key, 3)
+        k_net, k_env, k_herd, key = jax.random.split(key, 4)
         learner = ppo.init_train_state(k_net, tasks.OBS_DIM, PRIV_DIM, tasks.ACT_DIM, cfg.ppo)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, cfg.num_envs))
-        return TrainCarry(learner=learner, env_state=env_state, key=k, iteration=jnp.int32(0))
+        carry = TrainCarry(learner=learner, env_state=env_state, key=key, iteration=jnp.int32(0))
+        if cfg.has_herd:
+            adversaries = herd.init_herd(k_herd, cfg.herd_size, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, cfg.ppo)
+            carry = carry.replace(herd=adversaries, worst=jnp.arange(k, dtype=jnp.int32),
+                                  scores=jnp.zeros(cfg.herd_size, jnp.float32))
+        return carry
 
     def iteration(carry: TrainCarry, _) -> tuple[TrainCarry, dict[str, jax.Array]]:
-        key, k_roll, k_upd = jax.random.split(carry.key, 3)
-        env_state, tr, stats = rollout.collect(env, carry.learner.params, carry.env_state, k_roll, cfg.unroll)
+        key, k_roll, k_upd, k_adv = jax.random.split(carry.key, 4)
+        attackers = herd.gather(carry.herd, carry.worst) if cfg.has_herd else None
+        env_state, tr, tr_adv, stats = rollout.collect(env, carry.learner.params, carry.env_state, k_roll,
+                                                       cfg.unroll, None if attackers is None else attackers.params)
+        # Protagonist: one PPO update on the pooled data of the k attacked groups (gradient of eq. 3's mean).
         learner, m = ppo.update(carry.learner, tr, k_upd, cfg.ppo)
         n_done = jnp.sum(stats["done"])
         m["return"] = jnp.where(n_done > 0, jnp.sum(stats["return"] * stats["done"]) / jnp.maximum(n_done, 1),
@@ -76,13 +89,38 @@ def make_train(cfg: TrainConfig) -> Trainer:
         m["episodes"] = n_done.astype(jnp.float32)
         m["fail_rate"] = jnp.sum(stats["terminated"]) / jnp.maximum(n_done, 1)
         m["reward"] = jnp.mean(tr.reward)
-        return carry.replace(learner=learner, env_state=env_state, key=key, iteration=carry.iteration + 1), m
+        carry = carry.replace(learner=learner, env_state=env_state, key=key, iteration=carry.iteration + 1)
+        if cfg.has_herd:  # each attacking adversary takes its own PPO update on its own group's data (reward −r)
+            attackers, m_adv = jax.vmap(ppo.update, in_axes=(0, 0, 0, None))(
+                attackers, tr_adv, jax.random.split(k_adv, k), cfg.ppo)
+            carry = carry.replace(herd=herd.scatter(carry.herd, carry.worst, attackers))
+            m.update({f"adv_{n}": jnp.mean(m_adv[n]) for n in ("policy_loss", "value_loss", "entropy", "approx_kl")})
+        return carry, m
+
+    def score(carry: TrainCarry) -> TrainCarry:
+        """Re-score all m adversaries on the same deterministic episodes; re-select the worst k."""
+        key, k_eps = jax.random.split(carry.key)
+        keys = jax.random.split(k_eps, cfg.score_episodes)  # common random numbers for every adversary
+        act = functools.partial(networks.deterministic_action, carry.learner.params)
+        scores = jax.vmap(lambda p: jnp.mean(rollout.episode_returns(
+            env, act, keys, adversary=functools.partial(networks.deterministic_action, p))))(carry.herd.params)
+        return carry.replace(key=key, scores=scores, worst=herd.worst_k(scores, k).astype(jnp.int32))
+
+    def block(carry: TrainCarry, _):
+        carry, m = jax.lax.scan(iteration, carry, None, length=cfg.score_every)
+        carry = score(carry)
+        m["adv_scores"] = jnp.broadcast_to(carry.scores, (cfg.score_every, cfg.herd_size))
+        m["worst"] = jnp.broadcast_to(carry.worst, (cfg.score_every, k))
+        return carry, m
 
     def chunk(carry: TrainCarry):
-        return jax.lax.scan(iteration, carry, None, length=cfg.iters_per_chunk)
+        if not cfg.has_herd:
+            return jax.lax.scan(iteration, carry, None, length=cfg.iters_per_chunk)
+        carry, m = jax.lax.scan(block, carry, None, length=cfg.iters_per_chunk // cfg.score_every)
+        return carry, jax.tree.map(lambda x: x.reshape((cfg.iters_per_chunk,) + x.shape[2:]), m)
 
     def evaluate(params: networks.ACParams, keys: jax.Array) -> jax.Array:
-        return rollout.episode_returns(env, lambda obs: networks.deterministic_action(params, obs), keys)
+        return rollout.episode_returns(env, functools.partial(networks.deterministic_action, params), keys)
 
     return Trainer(cfg=cfg, env=env, init=init, chunk=chunk, evaluate=evaluate)
 
@@ -193,8 +231,11 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
                 it = c * cfg.iters_per_chunk + i + 1
                 row = {"iteration": it, "env_steps": it * cfg.steps_per_iter,
                        "wall_s": round(time.perf_counter() - t_start, 3)}
-                row.update({k: _mean(v[:, i]) for k, v in m.items()})
+                row.update({k: _mean(v[:, i]) for k, v in m.items() if v.ndim == 2})
                 row["return_per_seed"] = [float(x) for x in m["return"][:, i]]
+                if cfg.has_herd and it % cfg.score_every == 0:  # per seed: every adversary's score, the worst k
+                    row["adv_scores"] = np.asarray(m["adv_scores"][:, i]).round(4).tolist()
+                    row["worst"] = np.asarray(m["worst"][:, i]).tolist()
                 log.write(json.dumps(row) + "\n")
                 rows.append(row)
                 if writer is not None:
@@ -292,7 +333,10 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m reforma_jax.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("task", help=f"one of: {', '.join(tasks.TASKS)}")
-    p.add_argument("--method", default=None, help="ppo (rarl, rolah, reforma, reforma-n: not implemented yet)")
+    p.add_argument("--method", default=None, help="ppo (default), rarl, rolah (reforma, reforma-n: not yet)")
+    p.add_argument("--herd-size", type=int, default=None, help="m adversaries (rarl 1, rolah 10)")
+    p.add_argument("--worst-k", default=None, help="k worst adversaries that attack: an integer or e.g. 30%%")
+    p.add_argument("--alpha", type=float, default=None, help="NR-MDP adversary strength α in [0, 1]")
     p.add_argument("--seeds", type=int, default=None, help="independent runs, vmapped in one program")
     p.add_argument("--seed", type=int, default=None, help="base PRNG seed")
     p.add_argument("--steps", type=float, default=None, help="env steps per seed, e.g. 3e7")
@@ -312,7 +356,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     given = {"method": args.method, "seeds": args.seeds, "seed": args.seed, "num_envs": args.num_envs,
-             "controller": args.controller}
+             "controller": args.controller, "herd_size": args.herd_size, "worst_k": args.worst_k,
+             "alpha": args.alpha}
     overrides: dict[str, Any] = {k: v for k, v in given.items() if v is not None}
     if args.steps is not None:
         if not (math.isfinite(args.steps) and args.steps >= 1 and args.steps == int(args.steps)):

@@ -189,6 +189,13 @@ def build_config(preset: str, overrides: dict[str, Any]) -> TrainConfig:
         if method != "ppo":
             base.setdefault("alpha", ALPHA_TRAIN)
     base["worst_k"] = parse_worst_k(base.get("worst_k", 0), int(base.get("herd_size", 0)))
+    k, mb = base["worst_k"], int(ppo.get("num_minibatches", PPOConfig().num_minibatches))
+    if k > 0 and "num_envs" not in overrides and "num_envs" in base:
+        # A preset's env count that k does not divide is rounded down (each attacker gets an equal group).
+        n = int(base["num_envs"])
+        while n > k and (n % k or (n * int(base.get("unroll", 1))) % mb):
+            n -= 1
+        base["num_envs"] = n
     for k in ("actor_hidden", "critic_hidden"):
         if isinstance(ppo.get(k), int):
             ppo[k] = (ppo[k],)

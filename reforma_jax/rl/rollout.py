@@ -28,7 +28,8 @@ def _adv_value(adv: ACParams, obs: jax.Array, priv: jax.Array) -> jax.Array:
 
 
 def collect(env: Env, params: ACParams, states: EnvState, key: jax.Array, unroll: int,
-            adv: ACParams | None = None) -> tuple[EnvState, Transition, Transition | None, dict[str, jax.Array]]:
+            adv: ACParams | None = None, *, deterministic_protagonist: bool = False,
+            alpha: jax.Array | None = None) -> tuple[EnvState, Transition, Transition | None, dict[str, jax.Array]]:
     """`unroll` steps of the batched envs `states` [B] under the stochastic protagonist policy.
 
     adv: optional stacked adversaries [k] (B divisible by k); adversary j attacks envs j·B/k … (j+1)·B/k − 1
@@ -37,20 +38,28 @@ def collect(env: Env, params: ACParams, states: EnvState, key: jax.Array, unroll
     Returns the new states, the protagonist's [T, B] `Transition` (next_value from the pre-reset observation,
     so time limits are bootstrapped), the adversaries' [k, T, B/k] `Transition` (None without adversaries) and
     per-step episode statistics [T, B] (done, terminated, normalized return at done).
+    deterministic_protagonist: the protagonist acts as deployed, tanh(mean) (a frozen policy under attack).
+    alpha: override every episode's α (default: the α each episode drew at reset).
     """
-    step = jax.vmap(env.step)
+    step = jax.vmap(lambda s, a, aa: env.step(s, a, aa, alpha), in_axes=(0, 0, None if adv is None else 0))
 
     def body(s: EnvState, key: jax.Array):
         k_p, k_a = jax.random.split(key)
-        action, raw, logp = networks.sample_action(params, s.obs, k_p)
-        value = networks.value(params, s.obs, s.priv)
+        if deterministic_protagonist:  # frozen (deployed) policy: no critic needed, none may be loaded
+            action = networks.deterministic_action(params, s.obs)
+            raw, logp = action, jnp.zeros(action.shape[:-1])
+            value_fn = lambda p, o, e: jnp.zeros(o.shape[:-1])  # noqa: E731
+        else:
+            action, raw, logp = networks.sample_action(params, s.obs, k_p)
+            value_fn = networks.value
+        value = value_fn(params, s.obs, s.priv)
         if adv is None:
-            s2 = step(s, action)
+            s2 = step(s, action, None)
         else:
             adv_obs = s.obs[:, :STATE_DIM]
             a_adv, raw_a, logp_a = _adv_act(adv, adv_obs, k_a)
             s2 = step(s, action, a_adv)
-        next_value = networks.value(params, s2.final_obs, s2.final_priv)
+        next_value = value_fn(params, s2.final_obs, s2.final_priv)
         tr = Transition(obs=s.obs, priv=s.priv, raw_action=raw, log_prob=logp, value=value, reward=s2.reward,
                         next_value=next_value, terminated=s2.terminated, done=s2.done)
         tr_adv = None

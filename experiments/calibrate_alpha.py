@@ -1,0 +1,99 @@
+"""α calibration (DESIGN §6, issue 4): learned-adversary attacks on a frozen, trained PPO hover policy over the
+α grid; α_train = the smallest α at which the strongest of several fresh adversaries (fixed budget) lowers the
+normalized return by at least a third (else 0.4).
+
+    PYTHONUNBUFFERED=1 python experiments/calibrate_alpha.py [--run-dir RUN] [--out DIR]
+
+Without --run-dir it first trains PPO on hover with the GPU preset (1 seed). Writes alpha_calibration.json and
+alpha_calibration.png to --out and prints a table last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from reforma_jax import tasks
+from reforma_jax.config import build_config
+from reforma_jax.policy import act_fn, load_policy
+from reforma_jax.rl import attack, ppo, rollout
+from reforma_jax.train import run, versions
+
+GRID = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.4)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--run-dir", default=None, help="a trained PPO hover run (default: train one now)")
+    ap.add_argument("--preset", default="gpu")
+    ap.add_argument("--adv-seeds", type=int, default=4)
+    ap.add_argument("--adv-envs", type=int, default=2048)
+    ap.add_argument("--adv-iters", type=int, default=100, help="PPO iterations of 32 steps per adversary")
+    ap.add_argument("--episodes", type=int, default=512)
+    ap.add_argument("--out", default=os.environ.get("OUT", "."))
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    run_dir = Path(args.run_dir) if args.run_dir else Path("/tmp/calib_ppo_hover")
+    if not args.run_dir:
+        run(build_config(args.preset, {"task": "hover"}), run_dir, progress=False)
+    prot, _ = load_policy(run_dir / "policy_seed0")
+    print(f"protagonist loaded from {run_dir} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    env = tasks.make("hover")
+    cfg = ppo.PPOConfig(num_minibatches=4)
+    attack_fn = attack.make_attack(env, cfg, args.adv_envs, 32, args.adv_iters)
+    attack_all = jax.jit(jax.vmap(attack_fn, in_axes=(None, 0, None)))
+    keys = jax.random.split(jax.random.PRNGKey(2026), args.episodes)
+    evaluate = jax.jit(jax.vmap(lambda a, al: attack.attacked_returns(env, prot, a, keys, al), in_axes=(0, None)))
+    base = float(jnp.mean(jax.jit(lambda k: rollout.episode_returns(env, act_fn(prot), k))(keys)))
+    rows = []
+    for alpha in GRID:
+        t1 = time.perf_counter()
+        advs, train_ret = attack_all(prot, jax.random.split(jax.random.PRNGKey(int(alpha * 1e4)), args.adv_seeds),
+                                     jnp.float32(alpha))
+        per_seed = np.asarray(jnp.mean(evaluate(advs.params, jnp.float32(alpha)), axis=-1))
+        rows.append({"alpha": alpha, "return_per_adv_seed": per_seed.tolist(), "strongest": float(per_seed.min()),
+                     "drop": float(1 - per_seed.min() / base),
+                     "train_return_last": np.asarray(train_ret[:, -1]).tolist(), "seconds": time.perf_counter() - t1})
+        print(rows[-1], flush=True)
+    chosen = next((r["alpha"] for r in rows if r["drop"] >= 1 / 3), 0.4)
+    res = {"undisturbed_return": base, "rows": rows, "alpha_train": chosen, "rule": "smallest α with drop >= 1/3",
+           "adversary_budget": {"seeds": args.adv_seeds, "envs": args.adv_envs, "iterations": args.adv_iters,
+                                "unroll": 32, "env_steps_per_adversary": args.adv_envs * 32 * args.adv_iters},
+           "eval_episodes": args.episodes, "protagonist_run": str(run_dir), "versions": versions(),
+           "wall_s": time.perf_counter() - t0}
+    (out / "alpha_calibration.json").write_text(json.dumps(res, indent=2))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot([r["alpha"] for r in rows], [r["strongest"] for r in rows], "o-", label="strongest learned adversary")
+    ax.axhline(base, color="gray", ls="--", label="no disturbance")
+    ax.axhline(2 / 3 * base, color="C3", ls=":", label="2/3 of undisturbed")
+    ax.axvline(chosen, color="C2", lw=0.8, label=f"α_train = {chosen}")
+    ax.set_xscale("log")
+    ax.set_xlabel("α")
+    ax.set_ylabel("normalized return (hover, trained PPO)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "alpha_calibration.png", dpi=120)
+    print(f"\ndevice {jax.devices()[0].device_kind}; undisturbed {base:.3f}")
+    print("| α | strongest adversary return | drop |\n|---|---|---|")
+    for r in rows:
+        print(f"| {r['alpha']} | {r['strongest']:.3f} | {r['drop']:.1%} |")
+    print(f"α_train = {chosen}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""The adversary herd (RARL / ROLAH): selection, shapes, zero-sum rewards, common-random-number scoring, attacks."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reforma_jax import tasks, train
+from reforma_jax.config import build_config
+from reforma_jax.rl import attack, herd, networks, ppo, rollout
+from reforma_jax.sim.params import PRIV_DIM
+
+SMALL = ppo.PPOConfig(num_minibatches=2, num_epochs=2, actor_hidden=(16, 16), critic_hidden=(16, 16), lr=1e-3)
+
+
+def test_worst_k_on_synthetic_scores():
+    scores = jnp.array([0.9, 0.2, 0.5, 0.2, 0.1, 0.7])
+    np.testing.assert_array_equal(np.asarray(herd.worst_k(scores, 3)), [4, 1, 3])  # ties: lower index first
+    np.testing.assert_array_equal(np.asarray(herd.worst_k(scores, 1)), [4])
+    assert herd.parse_worst_k("30%", 10) == 3 and herd.parse_worst_k("10%", 5) == 1
+    assert herd.parse_worst_k("50%", 20) == 10 and herd.parse_worst_k(4, 10) == 4
+    with pytest.raises(ValueError, match="percentage"):
+        herd.parse_worst_k("three", 10)
+
+
+@pytest.mark.parametrize("argv, msg", [
+    (["hover", "--method", "rolah", "--herd-size", "3", "--worst-k", "4"], "worst-k must satisfy 1 <= k <= herd-size"),
+    (["hover", "--method", "rolah", "--worst-k", "0"], "worst-k must satisfy"),
+    (["hover", "--method", "rolah", "--herd-size", "0"], "herd-size must be >= 1"),
+    (["hover", "--method", "rarl", "--alpha", "1.5"], "alpha must be in [0, 1]"),
+    (["hover", "--method", "rolah", "--alpha", "-0.1"], "alpha must be in [0, 1]"),
+    (["hover", "--method", "ppo", "--herd-size", "3"], "no adversaries"),
+])
+def test_bad_herd_options(argv, msg, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main(argv)
+    assert e.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_method_defaults():
+    rarl, rolah = build_config("tiny", {"method": "rarl"}), build_config("tiny", {"method": "rolah"})
+    assert (rarl.herd_size, rarl.worst_k) == (1, 1) and (rolah.herd_size, rolah.worst_k) == (10, 3)
+    assert rarl.alpha == rolah.alpha > 0 and build_config("tiny", {}).herd_size == 0
+    # fixed α in every training episode
+    assert rolah.task_config().alpha_range == (rolah.alpha, rolah.alpha)
+    # a preset env count that k does not divide is rounded down to a multiple of k
+    assert build_config("gpu", {"method": "rolah"}).num_envs % 3 == 0
+
+
+def test_herd_shapes_gather_scatter():
+    h = herd.init_herd(jax.random.PRNGKey(0), 5, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, SMALL)
+    assert all(x.shape[0] == 5 for x in jax.tree.leaves(h))
+    assert h.params.actor["params"]["mlp"]["Dense_0"]["kernel"].shape == (5, tasks.STATE_DIM, 16)
+    idx = jnp.array([3, 1])
+    sub = herd.gather(h, idx)
+    assert all(x.shape[0] == 2 for x in jax.tree.leaves(sub))
+    bumped = jax.tree.map(lambda x: x + 1 if jnp.issubdtype(x.dtype, jnp.floating) else x, sub)
+    h2 = herd.scatter(h, idx, bumped)
+    k0 = h.params.actor["params"]["mlp"]["Dense_0"]["kernel"]
+    k2 = h2.params.actor["params"]["mlp"]["Dense_0"]["kernel"]
+    np.testing.assert_array_equal(np.asarray(k2)[[0, 2, 4]], np.asarray(k0)[[0, 2, 4]])
+    np.testing.assert_allclose(np.asarray(k2)[[3, 1]], np.asarray(k0)[[3, 1]] + 1)
+
+
+ENV = tasks.make("hover", alpha_range=(0.3, 0.3), alpha_norm=0.3)
+
+
+def test_adversary_reward_is_exactly_minus_protagonist():
+    prot = networks.init_params(jax.random.PRNGKey(1), tasks.OBS_DIM, PRIV_DIM, tasks.ACT_DIM, SMALL.network)
+    adv = herd.init_herd(jax.random.PRNGKey(2), 2, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, SMALL).params
+    states = jax.vmap(ENV.reset)(jax.random.split(jax.random.PRNGKey(3), 8))
+    _, tr, tr_adv, _ = jax.jit(lambda s: rollout.collect(ENV, prot, s, jax.random.PRNGKey(4), 6, adv))(states)
+    assert tr.reward.shape == (6, 8) and tr_adv.reward.shape == (2, 6, 4)
+    grouped = np.asarray(tr.reward).reshape(6, 2, 4).transpose(1, 0, 2)
+    np.testing.assert_array_equal(np.asarray(tr_adv.reward), -grouped)
+    np.testing.assert_array_equal(np.asarray(tr_adv.obs), np.asarray(tr.obs[..., :16]).reshape(6, 2, 4, 16)
+                                  .transpose(1, 0, 2, 3))
+
+
+def test_rarl_is_the_m1_case_and_crn_scoring():
+    """One chunk of RARL through the shared herd code; then scoring with equal adversaries gives equal scores."""
+    cfg = build_config("tiny", {"method": "rarl", "alpha": 0.3})
+    tr = train.make_train(cfg)
+    carry = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    assert jax.tree.leaves(carry.herd)[0].shape[0] == 1 and carry.worst.tolist() == [0]
+    before = carry.herd.params.actor["params"]["mlp"]["Dense_0"]["kernel"]
+    carry, m = jax.jit(tr.chunk)(carry)
+    after = carry.herd.params.actor["params"]["mlp"]["Dense_0"]["kernel"]
+    assert not np.allclose(np.asarray(before), np.asarray(after))  # the adversary was updated
+    assert m["adv_scores"].shape == (cfg.iters_per_chunk, 1) and np.isfinite(np.asarray(m["adv_value_loss"])).all()
+    # common random numbers: a herd of identical adversaries scores identically, episode by episode
+    same = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], (3,) + x.shape[1:]), carry.herd.params)
+    keys = jax.random.split(jax.random.PRNGKey(9), 4)
+    act = functools.partial(networks.deterministic_action, carry.learner.params)
+    per_ep = jax.jit(jax.vmap(lambda p: rollout.episode_returns(
+        tr.env, act, keys, adversary=functools.partial(networks.deterministic_action, p))))(same)
+    per_ep = np.asarray(per_ep)
+    np.testing.assert_array_equal(per_ep[0], per_ep[1])
+    np.testing.assert_array_equal(per_ep[0], per_ep[2])
+    assert np.ptp(per_ep[0]) > 0  # the episodes themselves differ (different drones and starts)
+
+
+def test_learned_adversary_lowers_frozen_protagonist_return():
+    """A fresh adversary trained briefly against a frozen policy lowers its deterministic return (2 s episodes and
+    α = 0.8 so that a few CPU iterations suffice)."""
+    env = tasks.make("hover", randomize=False, episode_s=2.0)
+    prot = networks.init_params(jax.random.PRNGKey(1), tasks.OBS_DIM, 0, tasks.ACT_DIM, SMALL.network)
+    fn = attack.make_attack(env, SMALL, num_envs=64, unroll=16, iterations=60)
+    adv, train_ret = jax.jit(fn)(prot, jax.random.PRNGKey(5), jnp.float32(0.8))
+    keys = jax.random.split(jax.random.PRNGKey(6), 16)
+    ev = jax.jit(lambda a: jnp.mean(attack.attacked_returns(env, prot, a, keys, jnp.float32(0.8))))
+    fresh = ppo.init_train_state(jax.random.PRNGKey(5), tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, SMALL).params
+    r_fresh, r_trained = float(ev(fresh)), float(ev(adv.params))
+    print(f"\nprotagonist return: fresh adversary {r_fresh:.3f}, trained adversary {r_trained:.3f}")
+    assert r_trained < r_fresh - 0.05

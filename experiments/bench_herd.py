@@ -20,9 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from reforma_jax import tasks
 from reforma_jax.config import ALPHA_TRAIN, build_config
 from reforma_jax.policy import load_policy
-from reforma_jax.rl import attack, ppo
+from reforma_jax.rl import attack, herd, ppo
+from reforma_jax.sim.params import PRIV_DIM
 from reforma_jax.train import make_train, run, versions
 
 
@@ -71,8 +73,10 @@ def one(task, method, over, alpha, args, out) -> dict:
     env = make_train(build_config("gpu", {"task": task})).env
     prot, _ = load_policy(d / "policy_seed0")
     fn = attack.make_attack(env, ppo.PPOConfig(num_minibatches=4), 2048, 32, args.adv_iters)
-    advs, _ = jax.jit(jax.vmap(fn, in_axes=(None, 0, None)))(
-        prot, jax.random.split(jax.random.PRNGKey(7), args.adv_seeds), jnp.float32(alpha))
+    fresh = herd.init_herd(jax.random.PRNGKey(8), args.adv_seeds, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM,
+                           ppo.PPOConfig(num_minibatches=4))
+    advs, _ = jax.jit(jax.vmap(fn, in_axes=(None, 0, 0, None)))(
+        prot, fresh, jax.random.split(jax.random.PRNGKey(7), args.adv_seeds), jnp.float32(alpha))
     keys = jax.random.split(jax.random.PRNGKey(2027), 512)
     ev = jax.jit(jax.vmap(lambda a: attack.attacked_returns(env, prot, a, keys, jnp.float32(alpha))))
     attacked = np.asarray(ev(advs.params)).mean(axis=1)

@@ -16,10 +16,10 @@ METHODS = ("ppo", "rarl", "rolah")
 PLANNED_METHODS = ("reforma", "reforma-n")  # see the open issues
 # Herd defaults per method (DESIGN §7): (herd size m, worst k). PPO has no adversary.
 HERD_DEFAULTS = {"ppo": (0, 0), "rarl": (1, 1), "rolah": (10, "30%")}
-# α_train (DESIGN §6). PROVISIONAL until experiments/calibrate_alpha.py has been run on a GPU and its result
-# committed to experiments/results/alpha_calibration.json: DESIGN's one-seed probe saw a learned adversary cut
-# trained PPO's hover return by 5 % at α = 0.2 and by 55 % at α = 0.5.
-ALPHA_TRAIN = 0.3
+# α_train (DESIGN §6), from experiments/results/alpha_calibration.json (H200, `experiments/calibrate_alpha.py
+# --adv-seeds 3 --adv-iters 60`): no α of the grid {0.01 … 0.4} let the strongest of 3 fresh learned adversaries
+# (3.9M env steps each) cut trained PPO's hover return by a third (0.4: −13 %), so the rule's fallback applies.
+ALPHA_TRAIN = 0.4
 PPO_FIELDS = tuple(f.name for f in dataclasses.fields(PPOConfig))
 
 

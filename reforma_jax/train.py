@@ -51,12 +51,14 @@ class TrainCarry:
 
 @dataclass(frozen=True)
 class Trainer:
-    """Pure functions of one seed (vmap them for several): init(key) → carry, chunk(carry) → (carry, metrics
-    [iters_per_chunk]), evaluate(params, keys) → normalized returns [N]."""
+    """Functions of one seed: init(key) → carry (eager), init_seeds(keys) → stacked carries, and the pure, jittable
+    chunk(carry) → (carry, metrics [iters_per_chunk]) and evaluate(params, keys) → normalized returns [N] (vmap
+    them over seeds)."""
 
     cfg: TrainConfig
     env: tasks.Env
     init: Any
+    init_seeds: Any
     chunk: Any
     evaluate: Any
 
@@ -65,16 +67,23 @@ def make_train(cfg: TrainConfig) -> Trainer:
     env = tasks.Env(cfg.task_config())
     k = cfg.worst_k
 
+    reset_batch = jax.jit(jax.vmap(env.reset))
+
     def init(key: jax.Array) -> TrainCarry:
+        """One seed's fresh carry. Eager (not jitted; networks are initialized one by one, see herd.init_herd)."""
         k_net, k_env, k_herd, key = jax.random.split(key, 4)
         learner = ppo.init_train_state(k_net, tasks.OBS_DIM, PRIV_DIM, tasks.ACT_DIM, cfg.ppo)
-        env_state = jax.vmap(env.reset)(jax.random.split(k_env, cfg.num_envs))
+        env_state = reset_batch(jax.random.split(k_env, cfg.num_envs))
         carry = TrainCarry(learner=learner, env_state=env_state, key=key, iteration=jnp.int32(0))
         if cfg.has_herd:
             adversaries = herd.init_herd(k_herd, cfg.herd_size, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, cfg.ppo)
             carry = carry.replace(herd=adversaries, worst=jnp.arange(k, dtype=jnp.int32),
                                   scores=jnp.zeros(cfg.herd_size, jnp.float32))
         return carry
+
+    def init_seeds(keys: jax.Array) -> TrainCarry:
+        """The carries of several seeds stacked on a leading axis (what the vmapped chunk takes)."""
+        return herd.stack([init(kk) for kk in keys])
 
     def iteration(carry: TrainCarry, _) -> tuple[TrainCarry, dict[str, jax.Array]]:
         key, k_roll, k_upd, k_adv = jax.random.split(carry.key, 4)
@@ -122,7 +131,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
     def evaluate(params: networks.ACParams, keys: jax.Array) -> jax.Array:
         return rollout.episode_returns(env, functools.partial(networks.deterministic_action, params), keys)
 
-    return Trainer(cfg=cfg, env=env, init=init, chunk=chunk, evaluate=evaluate)
+    return Trainer(cfg=cfg, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
 
 
 def seed_keys_for(cfg: TrainConfig) -> jax.Array:
@@ -182,12 +191,11 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     t_start = time.perf_counter()
     trainer = make_train(cfg)
     seed_keys = seed_keys_for(cfg)
-    init_all = jax.jit(jax.vmap(trainer.init))
     chunk_all = jax.jit(jax.vmap(trainer.chunk), donate_argnums=0)
     eval_keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
     eval_all = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
 
-    carry = init_all(seed_keys)
+    carry = trainer.init_seeds(seed_keys)
     if resume:
         saved = checkpoint.latest_step(ckpt_dir)
         if saved is None:

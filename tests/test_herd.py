@@ -83,7 +83,7 @@ def test_rarl_is_the_m1_case_and_crn_scoring():
     """One chunk of RARL through the shared herd code; then scoring with equal adversaries gives equal scores."""
     cfg = build_config("tiny", {"method": "rarl", "alpha": 0.3})
     tr = train.make_train(cfg)
-    carry = jax.jit(tr.init)(jax.random.PRNGKey(0))
+    carry = tr.init(jax.random.PRNGKey(0))
     assert jax.tree.leaves(carry.herd)[0].shape[0] == 1 and carry.worst.tolist() == [0]
     before = carry.herd.params.actor["params"]["mlp"]["Dense_0"]["kernel"]
     carry, m = jax.jit(tr.chunk)(carry)
@@ -103,15 +103,16 @@ def test_rarl_is_the_m1_case_and_crn_scoring():
 
 
 def test_learned_adversary_lowers_frozen_protagonist_return():
-    """A fresh adversary trained briefly against a frozen policy lowers its deterministic return (2 s episodes and
-    α = 0.8 so that a few CPU iterations suffice)."""
-    env = tasks.make("hover", randomize=False, episode_s=2.0)
-    prot = networks.init_params(jax.random.PRNGKey(1), tasks.OBS_DIM, 0, tasks.ACT_DIM, SMALL.network)
-    fn = attack.make_attack(env, SMALL, num_envs=64, unroll=16, iterations=60)
-    adv, train_ret = jax.jit(fn)(prot, jax.random.PRNGKey(5), jnp.float32(0.8))
+    """A fresh adversary trained briefly against a frozen policy lowers its deterministic return. (CPU-sized:
+    2 s episodes starting at the target, nominal drone, α = 0.8.)"""
+    env = tasks.make("hover", randomize=False, episode_s=2.0, start_halfwidth=0.0)
+    cfg = ppo.PPOConfig(num_minibatches=2, num_epochs=4, actor_hidden=(16, 16), critic_hidden=(16, 16), lr=3e-3)
+    prot = networks.init_params(jax.random.PRNGKey(1), tasks.OBS_DIM, 0, tasks.ACT_DIM, cfg.network)
+    fn = attack.make_attack(env, cfg, num_envs=256, unroll=16, iterations=40)
+    fresh_state = ppo.init_train_state(jax.random.PRNGKey(5), tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, cfg)
+    adv, train_ret = jax.jit(fn)(prot, fresh_state, jax.random.PRNGKey(5), jnp.float32(0.8))
     keys = jax.random.split(jax.random.PRNGKey(6), 16)
     ev = jax.jit(lambda a: jnp.mean(attack.attacked_returns(env, prot, a, keys, jnp.float32(0.8))))
-    fresh = ppo.init_train_state(jax.random.PRNGKey(5), tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, SMALL).params
-    r_fresh, r_trained = float(ev(fresh)), float(ev(adv.params))
+    r_fresh, r_trained = float(ev(fresh_state.params)), float(ev(adv.params))
     print(f"\nprotagonist return: fresh adversary {r_fresh:.3f}, trained adversary {r_trained:.3f}")
     assert r_trained < r_fresh - 0.05

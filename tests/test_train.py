@@ -25,7 +25,7 @@ def _tiny(**over):
     (["hover", "--num-envs", "0"], "num-envs must be >= 1"),
     (["hover", "--num-envs", "15", "--preset", "tiny", "--set", "unroll=1"], "not divisible by num_minibatches"),
     (["hover", "--method", "sac"], "unknown method 'sac'; valid: ppo"),
-    (["hover", "--method", "rolah"], "not implemented yet"),
+    (["hover", "--method", "reforma"], "not implemented yet"),
     (["hovr"], "unknown task 'hovr'; valid: hover, gate, hover-takeoff"),
     (["hover", "--controller", "pid"], "unknown controller mode"),
     (["hover", "--set", "lr=-1"], "lr > 0"),
@@ -54,13 +54,13 @@ def test_vmapped_seeds_differ_and_equal_single_seed_runs():
     cfg2 = _tiny(seeds=2)
     tr = train.make_train(cfg2)
     chunk = jax.jit(jax.vmap(tr.chunk))
-    carry2, m2 = chunk(jax.jit(jax.vmap(tr.init))(train.seed_keys_for(cfg2)))
+    carry2, m2 = chunk(tr.init_seeds(train.seed_keys_for(cfg2)))
     p2 = carry2.learner.params.actor
     leaves = jax.tree.leaves(p2)
     assert any(not np.allclose(x[0], x[1]) for x in leaves)  # the two seeds differ
     for i in range(2):
         cfg1 = _tiny(seeds=1, seed=i)
-        carry1, m1 = chunk(jax.jit(jax.vmap(tr.init))(train.seed_keys_for(cfg1)))
+        carry1, m1 = chunk(tr.init_seeds(train.seed_keys_for(cfg1)))
         for a, b in zip(jax.tree.leaves(carry1.learner.params.actor), leaves, strict=True):
             # float32 reductions batch differently under vmap; the gap stays far below the seed-to-seed one
             gap = np.abs(np.asarray(a[0]) - np.asarray(b[i])).max()
@@ -70,7 +70,7 @@ def test_vmapped_seeds_differ_and_equal_single_seed_runs():
 
 # --- checkpoints and resume ----------------------------------------------------------------------------------
 def _final_state(run_dir, cfg):
-    template = jax.jit(jax.vmap(train.make_train(cfg).init))(train.seed_keys_for(cfg))
+    template = train.make_train(cfg).init_seeds(train.seed_keys_for(cfg))
     state, saved_cfg, step = checkpoint.restore(run_dir / "checkpoints", template)
     return state, saved_cfg, step
 

@@ -14,7 +14,6 @@ import jax.numpy as jnp
 from reforma_jax import tasks
 from reforma_jax.rl import networks, ppo, rollout
 from reforma_jax.rl.networks import ACParams
-from reforma_jax.sim.params import PRIV_DIM
 
 
 @flax.struct.dataclass
@@ -25,15 +24,17 @@ class AttackCarry:
 
 
 def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int) -> Any:
-    """→ attack(protagonist params, key, alpha) → (adversary TrainState, mean training return per iteration).
+    """→ attack(protagonist params, adversary, key, alpha) → (trained adversary, mean training return per iteration).
+
+    `adversary` is a fresh `ppo.TrainState` (obs s_t, priv e_t, 4 actions) made outside the jitted program, e.g.
+    `herd.init_herd(key, n_seeds, ...)` for a vmapped set of seeds.
 
     The protagonist acts deterministically (as deployed) and is never updated; the adversary sees s_t and gets
     −r. α is a traced argument: one compiled program serves every α of a sweep.
     """
 
-    def attack(prot: ACParams, key: jax.Array, alpha: jax.Array):
-        k_adv, k_env, key = jax.random.split(key, 3)
-        adversary = ppo.init_train_state(k_adv, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, cfg)
+    def attack(prot: ACParams, adversary: ppo.TrainState, key: jax.Array, alpha: jax.Array):
+        k_env, key = jax.random.split(key)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
 
         def iteration(c: AttackCarry, _):

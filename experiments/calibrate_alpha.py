@@ -23,8 +23,7 @@ import numpy as np
 from reforma_jax import tasks
 from reforma_jax.config import build_config
 from reforma_jax.policy import act_fn, load_policy
-from reforma_jax.rl import attack, herd, ppo, rollout
-from reforma_jax.sim.params import PRIV_DIM
+from reforma_jax.rl import attack, ppo, rollout
 from reforma_jax.train import run, versions
 
 GRID = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.4)
@@ -50,22 +49,17 @@ def main() -> None:
     print(f"protagonist loaded from {run_dir} ({time.perf_counter() - t0:.0f} s)", flush=True)
     env = tasks.make("hover")
     cfg = ppo.PPOConfig(num_minibatches=4)
-    attack_fn = attack.make_attack(env, cfg, args.adv_envs, 32, args.adv_iters)
-    attack_all = jax.jit(jax.vmap(attack_fn, in_axes=(None, 0, 0, None)))
     keys = jax.random.split(jax.random.PRNGKey(2026), args.episodes)
-    evaluate = jax.jit(jax.vmap(lambda a, al: attack.attacked_returns(env, prot, a, keys, al), in_axes=(0, None)))
+    strongest = jax.jit(attack.make_strongest_attack(env, cfg, args.adv_envs, 32, args.adv_iters, keys))
     base = float(jnp.mean(jax.jit(lambda k: rollout.episode_returns(env, act_fn(prot), k))(keys)))
     rows = []
     for alpha in GRID:
         t1 = time.perf_counter()
-        fresh = herd.init_herd(jax.random.PRNGKey(int(alpha * 1e4) + 1), args.adv_seeds, tasks.STATE_DIM, PRIV_DIM,
-                               tasks.ACT_DIM, cfg)
+        fresh = attack.fresh_adversaries(jax.random.PRNGKey(int(alpha * 1e4) + 1), args.adv_seeds, cfg)
         seeds = jax.random.split(jax.random.PRNGKey(int(alpha * 1e4)), args.adv_seeds)
-        advs, train_ret = attack_all(prot, fresh, seeds, jnp.float32(alpha))
-        per_seed = np.asarray(jnp.mean(evaluate(advs.params, jnp.float32(alpha)), axis=-1))
+        per_seed = np.asarray(strongest(prot, fresh, seeds, jnp.float32(alpha)))
         rows.append({"alpha": alpha, "return_per_adv_seed": per_seed.tolist(), "strongest": float(per_seed.min()),
-                     "drop": float(1 - per_seed.min() / base),
-                     "train_return_last": np.asarray(train_ret[:, -1]).tolist(), "seconds": time.perf_counter() - t1})
+                     "drop": float(1 - per_seed.min() / base), "seconds": time.perf_counter() - t1})
         print(rows[-1], flush=True)
     chosen = next((r["alpha"] for r in rows if r["drop"] >= 1 / 3), 0.4)
     res = {"undisturbed_return": base, "rows": rows, "alpha_train": chosen, "rule": "smallest α with drop >= 1/3",

@@ -12,10 +12,13 @@ from reforma_jax import tasks
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rl.ppo import PPOConfig
 
-METHODS = ("ppo", "rarl", "rolah")
-PLANNED_METHODS = ("reforma", "reforma-n")  # see the open issues
+METHODS = ("ppo", "rarl", "rolah", "reforma", "reforma-n")
+DEFAULT_METHOD = "reforma"  # what `python -m reforma_jax.train hover` trains
+REFORMA_METHODS = ("reforma", "reforma-n")  # two phases: μ + π + herd, then ρ (rl/rma.py)
 # Herd defaults per method (DESIGN §7): (herd size m, worst k). PPO has no adversary.
-HERD_DEFAULTS = {"ppo": (0, 0), "rarl": (1, 1), "rolah": (10, "30%")}
+HERD_DEFAULTS = {"ppo": (0, 0), "rarl": (1, 1), "rolah": (10, "30%"), "reforma": (10, "30%"),
+                 "reforma-n": (10, "30%")}
+LATENT_DIM = 8  # z_t ∈ R^8 (paper §III-C)
 # α_train (DESIGN §6), from experiments/results/alpha_calibration.json (H200, `experiments/calibrate_alpha.py
 # --adv-seeds 3 --adv-iters 60`): no α of the grid {0.01 … 0.4} let the strongest of 3 fresh learned adversaries
 # (3.9M env steps each) cut trained PPO's hover return by a third (0.4: −13 %), so the rule's fallback applies.
@@ -39,17 +42,31 @@ class TrainConfig:
     checkpoint_every: int = 10  # chunks between checkpoints
     herd_size: int = 0  # m adversaries (0: none; rarl 1, rolah 10)
     worst_k: int = 0  # k worst adversaries attack each iteration (paper eq. 3)
-    alpha: float = 0.0  # NR-MDP adversary strength (eq. 2), fixed for rarl/rolah
+    alpha: float = 0.0  # NR-MDP adversary strength (eq. 2): fixed for rarl/rolah; reforma draws U[0, 1.2 alpha]
     score_every: int = 10  # iterations between re-scoring the herd (must divide iters_per_chunk)
     score_episodes: int = 32  # deterministic common-random-number episodes per adversary and scoring
+    adapt_steps: int = 0  # REFORMA phase 2: env steps per seed that train ρ (one Adam step per env step)
+    adapt_lr: float = 1e-3  # phase-2 Adam learning rate for ρ
+    history_len: int = 300  # REFORMA: steps of (s, ā, a^p) history that ρ reads
     ppo: PPOConfig = PPOConfig()
     task_overrides: tuple[tuple[str, Any], ...] = ()  # extra TaskConfig fields, e.g. (("ctrl_hz", 30),)
 
     def __post_init__(self):
         if self.method not in METHODS:
-            if self.method in PLANNED_METHODS:
-                raise ValueError(f"method {self.method!r} is not implemented yet; available: {', '.join(METHODS)}")
             raise ValueError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
+        if self.is_reforma:
+            from reforma_jax.rl.rma import MIN_HISTORY
+
+            if self.ppo.latent_dim < 1:
+                raise ValueError(f"method {self.method} needs latent_dim >= 1, got {self.ppo.latent_dim}")
+            if int(self.adapt_steps) < 1:
+                raise ValueError(f"adapt-steps (phase 2) must be >= 1 for {self.method}, got {self.adapt_steps}")
+            if int(self.history_len) < MIN_HISTORY:
+                raise ValueError(f"history-len must be >= {MIN_HISTORY} (ρ's convolutions), got {self.history_len}")
+            if not self.adapt_lr > 0:
+                raise ValueError(f"adapt-lr must be > 0, got {self.adapt_lr}")
+        elif self.ppo.latent_dim:
+            raise ValueError(f"latent_dim is REFORMA's (method reforma or reforma-n), not {self.method}'s")
         for name in ("seeds", "total_steps", "num_envs", "unroll", "iters_per_chunk", "eval_episodes",
                      "checkpoint_every"):
             if int(getattr(self, name)) < 1:
@@ -84,12 +101,28 @@ class TrainConfig:
             raise ValueError("need lr > 0, num_epochs >= 1 and num_minibatches >= 1")
         self.task_config()  # validates task, controller and overrides (clear ValueErrors)
 
-    def task_config(self) -> tasks.TaskConfig:
+    def task_config(self, history: bool = False) -> tasks.TaskConfig:
+        """The training env; `history`: with REFORMA's ring buffer for ρ (phase 2 and deployment)."""
         over = dict(self.task_overrides)
         if self.method in ("rarl", "rolah"):  # fixed α in every episode
             over.setdefault("alpha_range", (self.alpha, self.alpha))
             over.setdefault("alpha_norm", max(self.alpha, 1e-6))
+        if self.is_reforma:  # α ~ U[0, 1.2 α_train] per episode (DESIGN §6); e_α spans that range
+            over.setdefault("alpha_range", (0.0, min(1.0, 1.2 * self.alpha)))
+            over.setdefault("alpha_norm", max(min(1.0, 1.2 * self.alpha), 1e-6))
+            if history:
+                over.setdefault("history_len", int(self.history_len))
         return tasks.task_config(self.task, controller=self.controller, **over)
+
+    @property
+    def is_reforma(self) -> bool:
+        return self.method in REFORMA_METHODS
+
+    @property
+    def adapt_iters(self) -> int:
+        """Phase-2 iterations (of `unroll` env steps each), rounded up to whole chunks."""
+        per_chunk = self.steps_per_iter * self.iters_per_chunk
+        return -(-int(self.adapt_steps) // per_chunk) * self.iters_per_chunk
 
     @property
     def has_herd(self) -> bool:
@@ -126,13 +159,15 @@ def _tuplify(d: dict) -> dict:
 PRESETS: dict[str, dict[str, Any]] = {
     # One GPU: thousands of envs, large minibatches.
     "gpu": dict(num_envs=4096, unroll=32, total_steps=30_000_000, iters_per_chunk=10, eval_episodes=1024,
+                adapt_steps=10_000_000,
                 ppo=dict(num_minibatches=8, num_epochs=4)),
     # A 2-core CPU: finishes in about 15 min and still hovers (see README / BENCHMARKS.md).
     "cpu": dict(num_envs=256, unroll=32, total_steps=8_000_000, iters_per_chunk=10, eval_episodes=256,
+                adapt_steps=2_000_000, score_episodes=16,
                 ppo=dict(num_minibatches=4, num_epochs=4)),
     # Tests and smoke runs.
     "tiny": dict(num_envs=16, unroll=8, total_steps=1024, iters_per_chunk=2, eval_episodes=8,
-                 checkpoint_every=1, score_every=1, score_episodes=4,
+                 checkpoint_every=1, score_every=1, score_episodes=4, adapt_steps=256, history_len=40,
                  ppo=dict(num_minibatches=2, num_epochs=1, actor_hidden=(16, 16), critic_hidden=(16, 16))),
 }
 
@@ -163,6 +198,7 @@ def build_config(preset: str, overrides: dict[str, Any]) -> TrainConfig:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     base = dict(PRESETS[preset])
     ppo = dict(base.pop("ppo", {}))
+    preset_adapt_steps = base.pop("adapt_steps", None)  # a preset's phase-2 budget applies to REFORMA only
     task_over: dict[str, Any] = {}
     top = {f.name for f in dataclasses.fields(TrainConfig)} - {"ppo", "task_overrides"}
     for key, val in overrides.items():
@@ -188,6 +224,10 @@ def build_config(preset: str, overrides: dict[str, Any]) -> TrainConfig:
         base.setdefault("worst_k", k_default)
         if method != "ppo":
             base.setdefault("alpha", ALPHA_TRAIN)
+        if method in REFORMA_METHODS:
+            ppo.setdefault("latent_dim", LATENT_DIM)
+            if preset_adapt_steps is not None:
+                base.setdefault("adapt_steps", preset_adapt_steps)
     base["worst_k"] = parse_worst_k(base.get("worst_k", 0), int(base.get("herd_size", 0)))
     k, mb = base["worst_k"], int(ppo.get("num_minibatches", PPOConfig().num_minibatches))
     if k > 0 and "num_envs" not in overrides and "num_envs" in base:

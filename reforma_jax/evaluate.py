@@ -8,6 +8,7 @@ noise/random conditions with --disturbance (the learned-adversary suite comes wi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -40,12 +41,13 @@ def evaluate_run(run_dir: str | Path, *, episodes: int = 1024, seed: int = 12345
         cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
     except (ValueError, TypeError, KeyError) as e:
         raise checkpoint.CheckpointError(f"{run_dir / 'config.json'} is not a valid run config: {e}") from None
+    policies = [load_policy(d)[0] for d in dirs]
     task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
-    env = tasks.Env(task_cfg)
+    env = tasks.Env(dataclasses.replace(task_cfg, history_len=policies[0].history_len))
     dist = tasks.Disturbance.parse(disturbance)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     returns = jax.jit(lambda p, k: rollout.episode_returns(env, act_fn(p), k, dist))  # one compile, all seeds
-    per_seed = [float(np.mean(returns(load_policy(d)[0], keys))) for d in dirs]
+    per_seed = [float(np.mean(returns(p, keys))) for p in policies]
     return {"run_dir": str(run_dir), "task": task_cfg.name, "method": cfg.method, "controller": cfg.controller,
             "disturbance": disturbance, "episodes": episodes, "eval_seed": seed, "per_seed": per_seed,
             "mean": float(np.mean(per_seed)), "std": float(np.std(per_seed))}

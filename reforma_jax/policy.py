@@ -1,4 +1,10 @@
-"""Exported policies: the obs normalizer plus the actor, small and self-describing (`policy_meta.json`)."""
+"""Deployable policies: `Policy` (what evaluation, export and rendering act with) and its export format.
+
+A memoryless policy (PPO, RARL, ROLAH) is the actor plus its obs normalizer: a = π(s_t, ā_{t−1}). A REFORMA
+policy adds the adaptation module ρ: a = π(s_t, ā_{t−1}, ρ(history)) (paper Fig. 1, deployment). `act` takes
+only the observation and the history window — never e_t, the critic or the factor encoder μ — so a deployed
+policy cannot use privileged information. Exports are small and self-describing (`policy_meta.json`).
+"""
 
 from __future__ import annotations
 
@@ -8,34 +14,69 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from reforma_jax import checkpoint
-from reforma_jax.rl import networks
-from reforma_jax.rl.networks import ACParams, NetworkConfig
+from reforma_jax.rl import networks, rma, rollout
+from reforma_jax.rl.networks import ACParams, NetworkConfig, Params
 
 META = "policy_meta.json"
 
 
-def export_policy(path: str | Path, params: ACParams, meta: dict[str, Any]) -> Path:
-    """Write the deployable part of `params` (actor + normalizer; not the critic) to `path`."""
+@struct.dataclass
+class Policy:
+    """A deterministic deployable policy; a pytree (vmap it over seeds)."""
+
+    params: ACParams  # actor + obs normalizer (critic and encoder, if present, are never used)
+    rho: Params | None = None  # REFORMA's adaptation module; None for a memoryless policy
+    variant: str = struct.field(pytree_node=False, default="")  # "", "reforma" or "reforma-n"
+    history_len: int = struct.field(pytree_node=False, default=0)  # steps of history ρ reads (0: none)
+
+
+def act(policy: Policy, obs: jax.Array, window: jax.Array | None = None) -> jax.Array:
+    """Deterministic action [..., 4] from obs (s_t, ā_{t−1}) [..., 20] and, for REFORMA, the history window
+    [..., H, 24] (`tasks.history.window`)."""
+    obs = jnp.asarray(obs, jnp.float32)
+    if policy.rho is None:
+        return networks.deterministic_action(policy.params, obs)
+    if window is None or window.shape[-2] != policy.history_len:
+        got = "none" if window is None else f"{window.shape[-2]} steps"
+        raise ValueError(f"this {policy.variant} policy reads a history of {policy.history_len} steps, got {got}: "
+                         f"evaluate it in an env with task history_len = {policy.history_len}")
+    z_hat = rma.adapted_latent(policy.params, policy.rho, window, policy.variant)
+    return networks.deterministic_action(policy.params, obs, z_hat)
+
+
+def act_fn(policy: Policy) -> rollout.Act:
+    """Batched env state → action, reading only obs and the history window: what `rollout.episode_returns`,
+    the training-time scoring and the attack take."""
+    return lambda s: act(policy, s.obs, rollout.obs_window(s))
+
+
+def export_policy(path: str | Path, policy: Policy, meta: dict[str, Any]) -> Path:
+    """Write the deployable part of `policy` (actor, normalizer, ρ; not the critic or μ) to `path`."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
+    params = policy.params
     cfg = params.cfg
     obs_dim = params.obs_norm.mean.shape[-1]
     act_dim = params.actor["params"]["log_std"].shape[-1]
-    meta = {**meta, "obs_dim": obs_dim, "act_dim": act_dim,
+    meta = {**meta, "obs_dim": obs_dim, "act_dim": act_dim, "variant": policy.variant,
+            "history_len": policy.history_len,
             "network": {"actor_hidden": list(cfg.actor_hidden), "init_log_std": cfg.init_log_std,
-                        "obs_clip": cfg.obs_clip, "obs_std_min": cfg.obs_std_min}}
-    checkpoint.save_pytree(path / "params", {"actor": params.actor, "obs_norm": params.obs_norm}, meta,
-                           overwrite=True)
+                        "obs_clip": cfg.obs_clip, "obs_std_min": cfg.obs_std_min, "latent_dim": cfg.latent_dim}}
+    tree = {"actor": params.actor, "obs_norm": params.obs_norm}
+    if policy.rho is not None:
+        tree["rho"] = policy.rho
+    checkpoint.save_pytree(path / "params", tree, meta, overwrite=True)
     tmp = path / (META + ".tmp")
     tmp.write_text(json.dumps(meta, indent=2))
     tmp.replace(path / META)
     return path
 
 
-def load_policy(path: str | Path) -> tuple[ACParams, dict[str, Any]]:
-    """Load an exported policy → (params usable with `networks.deterministic_action`, meta)."""
+def load_policy(path: str | Path) -> tuple[Policy, dict[str, Any]]:
+    """Load an exported policy → (`Policy`, meta)."""
     path = Path(path)
     if not (path / META).is_file():
         raise checkpoint.CheckpointError(f"{path} is not an exported policy (no {META})")
@@ -43,15 +84,18 @@ def load_policy(path: str | Path) -> tuple[ACParams, dict[str, Any]]:
         meta = json.loads((path / META).read_text())
         net = meta["network"]
         cfg = NetworkConfig(actor_hidden=tuple(net["actor_hidden"]), init_log_std=net["init_log_std"],
-                            obs_clip=net["obs_clip"], obs_std_min=net["obs_std_min"])
+                            obs_clip=net["obs_clip"], obs_std_min=net["obs_std_min"],
+                            latent_dim=int(net.get("latent_dim", 0)))
         obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
+        variant, history_len = str(meta.get("variant", "")), int(meta.get("history_len", 0))
+        if variant and variant not in rma.VARIANTS:
+            raise ValueError(f"unknown variant {variant!r}")
     except (ValueError, KeyError, TypeError) as e:
         raise checkpoint.CheckpointError(f"{path / META} is corrupt: {e}") from None
     template = networks.init_params(jax.random.PRNGKey(0), obs_dim, 0, act_dim, cfg)
-    tree, _ = checkpoint.load_pytree(path / "params", {"actor": template.actor, "obs_norm": template.obs_norm})
-    return template.replace(actor=tree["actor"], obs_norm=tree["obs_norm"]), meta
-
-
-def act_fn(params: ACParams):
-    """obs [..., obs_dim] → deterministic action tanh(mean) [..., act_dim]."""
-    return lambda obs: networks.deterministic_action(params, jnp.asarray(obs, jnp.float32))
+    tree = {"actor": template.actor, "obs_norm": template.obs_norm}
+    if variant:
+        tree["rho"] = rma.init_adapt(jax.random.PRNGKey(0), history_len, cfg.latent_dim, variant, 1e-3).rho
+    tree, _ = checkpoint.load_pytree(path / "params", tree)
+    params = template.replace(actor=tree["actor"], obs_norm=tree["obs_norm"])
+    return Policy(params=params, rho=tree.get("rho"), variant=variant, history_len=history_len), meta

@@ -1,11 +1,18 @@
-"""Training: `make_train(cfg)` builds pure, compiled programs; `run` drives them; `python -m reforma_jax.train`.
+"""Training: `make_train(cfg)` / `make_adapt(cfg)` build pure, compiled programs; `run` drives them;
+`python -m reforma_jax.train`.
 
-One compiled chunk = `lax.scan` over `iters_per_chunk` PPO iterations (rollout → GAE → epochs × minibatches),
-vmapped over seeds, with the carry donated. The host loop around it only logs, evaluates and checkpoints.
+One compiled chunk = `lax.scan` over `iters_per_chunk` iterations, vmapped over seeds, with the carry donated;
+the host loop around it only logs, evaluates and checkpoints (one device→host transfer per chunk).
 
-    python -m reforma_jax.train hover                     # preset by backend (GPU: thousands of envs)
-    python -m reforma_jax.train gate --seeds 10 --steps 2e7 --controller cascade
-    python -m reforma_jax.train hover --resume runs/hover-ppo-20261213-150000
+- Phase 1 (every method): PPO iterations (rollout → GAE → epochs × minibatches) of the protagonist, and for
+  RARL/ROLAH/REFORMA the worst-k herd (paper eq. 3): the k attackers' own PPO updates and periodic re-scoring.
+  REFORMA's protagonist is π(s_t, ā_{t−1}, z_t) with the factor encoder μ trained through its loss (eq. 4).
+- Phase 2 (REFORMA, REFORMA-n): π, μ and the herd frozen; the adaptation module ρ learns ẑ_t ≈ z_t from the
+  history by MSE (eq. 5–6), one Adam step per env step, while the policy acts with ẑ (DAgger) under attack.
+
+    python -m reforma_jax.train hover                     # REFORMA, preset by backend (GPU: thousands of envs)
+    python -m reforma_jax.train gate --method ppo --seeds 10 --steps 2e7 --controller cascade
+    python -m reforma_jax.train hover --resume runs/hover-reforma-20261213-150000
 """
 
 from __future__ import annotations
@@ -14,13 +21,9 @@ import argparse
 import functools
 import json
 import math
-import platform
-import signal
 import sys
 import time
-import warnings
-from dataclasses import dataclass
-from importlib import metadata
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,18 +32,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import checkpoint, tasks
-from reforma_jax.config import PRESETS, TrainConfig, auto_preset, build_config, parse_value
-from reforma_jax.policy import export_policy
-from reforma_jax.rl import herd, networks, ppo, rollout
+from reforma_jax import checkpoint, runlog, tasks
+from reforma_jax import policy as pol
+from reforma_jax.config import DEFAULT_METHOD, METHODS, PRESETS, TrainConfig, auto_preset, build_config, parse_value
+from reforma_jax.rl import herd, networks, ppo, rma, rollout
+from reforma_jax.runlog import versions
 from reforma_jax.sim.params import PRIV_DIM
+from reforma_jax.tasks import history
+from reforma_jax.treeutil import index, stack
 
 
+# --- phase 1 ----------------------------------------------------------------------------------------------------
 @flax.struct.dataclass
 class TrainCarry:
-    """Everything one seed's training needs to continue: the whole run state that checkpoints hold."""
+    """Everything one seed's phase 1 needs to continue: the whole run state that checkpoints hold."""
 
-    learner: ppo.TrainState  # the protagonist
+    learner: ppo.TrainState  # the protagonist (REFORMA: with the factor encoder μ)
     env_state: tasks.EnvState
     key: jax.Array
     iteration: jax.Array
@@ -52,7 +59,7 @@ class TrainCarry:
 @dataclass(frozen=True)
 class Trainer:
     """Functions of one seed: init(key) → carry (eager), init_seeds(keys) → stacked carries, and the pure, jittable
-    chunk(carry) → (carry, metrics [iters_per_chunk]) and evaluate(params, keys) → normalized returns [N] (vmap
+    chunk(carry) → (carry, metrics [iters_per_chunk]) and evaluate(carry, keys) → normalized returns [N] (vmap
     them over seeds)."""
 
     cfg: TrainConfig
@@ -61,29 +68,41 @@ class Trainer:
     init_seeds: Any
     chunk: Any
     evaluate: Any
+    compiled: dict = field(default_factory=dict, repr=False)  # see `_compiled`
 
 
+def _episode_metrics(stats: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    n_done = jnp.sum(stats["done"])
+    return {"return": jnp.where(n_done > 0, jnp.sum(stats["return"] * stats["done"]) / jnp.maximum(n_done, 1),
+                                jnp.nan),
+            "episodes": n_done.astype(jnp.float32), "fail_rate": jnp.sum(stats["terminated"]) / jnp.maximum(n_done, 1)}
+
+
+@functools.lru_cache(maxsize=8)
 def make_train(cfg: TrainConfig) -> Trainer:
+    """Phase 1's programs for `cfg` (memoized: a resumed or repeated run in one process reuses them compiled)."""
     env = tasks.Env(cfg.task_config())
     k = cfg.worst_k
+    adv_cfg = cfg.ppo.replace(latent_dim=0)  # adversaries see s_t only: no latent
+    prot_priv = rma.SIDE_DIM if cfg.is_reforma else PRIV_DIM  # REFORMA's μ also needs (s_{t−1}, a^p_{t−1})
 
     reset_batch = jax.jit(jax.vmap(env.reset))
 
     def init(key: jax.Array) -> TrainCarry:
-        """One seed's fresh carry. Eager (not jitted; networks are initialized one by one, see herd.init_herd)."""
+        """One seed's fresh carry (networks are initialized one by one, not vmapped: see herd.init_herd)."""
         k_net, k_env, k_herd, key = jax.random.split(key, 4)
-        learner = ppo.init_train_state(k_net, tasks.OBS_DIM, PRIV_DIM, tasks.ACT_DIM, cfg.ppo)
+        learner = ppo.init_train_state_jit(k_net, tasks.OBS_DIM, prot_priv, tasks.ACT_DIM, cfg.ppo)
         env_state = reset_batch(jax.random.split(k_env, cfg.num_envs))
         carry = TrainCarry(learner=learner, env_state=env_state, key=key, iteration=jnp.int32(0))
         if cfg.has_herd:
-            adversaries = herd.init_herd(k_herd, cfg.herd_size, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, cfg.ppo)
+            adversaries = herd.init_herd(k_herd, cfg.herd_size, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, adv_cfg)
             carry = carry.replace(herd=adversaries, worst=jnp.arange(k, dtype=jnp.int32),
                                   scores=jnp.zeros(cfg.herd_size, jnp.float32))
         return carry
 
     def init_seeds(keys: jax.Array) -> TrainCarry:
         """The carries of several seeds stacked on a leading axis (what the vmapped chunk takes)."""
-        return herd.stack([init(kk) for kk in keys])
+        return stack([init(kk) for kk in keys])
 
     def iteration(carry: TrainCarry, _) -> tuple[TrainCarry, dict[str, jax.Array]]:
         key, k_roll, k_upd, k_adv = jax.random.split(carry.key, 4)
@@ -92,16 +111,12 @@ def make_train(cfg: TrainConfig) -> Trainer:
                                                        cfg.unroll, None if attackers is None else attackers.params)
         # Protagonist: one PPO update on the pooled data of the k attacked groups (gradient of eq. 3's mean).
         learner, m = ppo.update(carry.learner, tr, k_upd, cfg.ppo)
-        n_done = jnp.sum(stats["done"])
-        m["return"] = jnp.where(n_done > 0, jnp.sum(stats["return"] * stats["done"]) / jnp.maximum(n_done, 1),
-                                jnp.nan)
-        m["episodes"] = n_done.astype(jnp.float32)
-        m["fail_rate"] = jnp.sum(stats["terminated"]) / jnp.maximum(n_done, 1)
+        m.update(_episode_metrics(stats))
         m["reward"] = jnp.mean(tr.reward)
         carry = carry.replace(learner=learner, env_state=env_state, key=key, iteration=carry.iteration + 1)
         if cfg.has_herd:  # each attacking adversary takes its own PPO update on its own group's data (reward −r)
             attackers, m_adv = jax.vmap(ppo.update, in_axes=(0, 0, 0, None))(
-                attackers, tr_adv, jax.random.split(k_adv, k), cfg.ppo)
+                attackers, tr_adv, jax.random.split(k_adv, k), adv_cfg)
             carry = carry.replace(herd=herd.scatter(carry.herd, carry.worst, attackers))
             m.update({f"adv_{n}": jnp.mean(m_adv[n]) for n in ("policy_loss", "value_loss", "entropy", "approx_kl")})
         return carry, m
@@ -110,7 +125,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
         """Re-score all m adversaries on the same deterministic episodes; re-select the worst k."""
         key, k_eps = jax.random.split(carry.key)
         keys = jax.random.split(k_eps, cfg.score_episodes)  # common random numbers for every adversary
-        act = functools.partial(networks.deterministic_action, carry.learner.params)
+        act = rollout.training_act(carry.learner.params)
         scores = jax.vmap(lambda p: jnp.mean(rollout.episode_returns(
             env, act, keys, adversary=functools.partial(networks.deterministic_action, p))))(carry.herd.params)
         return carry.replace(key=key, scores=scores, worst=herd.worst_k(scores, k).astype(jnp.int32))
@@ -128,10 +143,115 @@ def make_train(cfg: TrainConfig) -> Trainer:
         carry, m = jax.lax.scan(block, carry, None, length=cfg.iters_per_chunk // cfg.score_every)
         return carry, jax.tree.map(lambda x: x.reshape((cfg.iters_per_chunk,) + x.shape[2:]), m)
 
-    def evaluate(params: networks.ACParams, keys: jax.Array) -> jax.Array:
-        return rollout.episode_returns(env, functools.partial(networks.deterministic_action, params), keys)
+    def evaluate(carry: TrainCarry, keys: jax.Array) -> jax.Array:
+        return rollout.episode_returns(env, rollout.training_act(carry.learner.params), keys)
 
     return Trainer(cfg=cfg, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
+
+
+# --- phase 2 (REFORMA) ------------------------------------------------------------------------------------------
+@flax.struct.dataclass
+class AdaptCarry:
+    """One seed's phase-2 state: the frozen phase-1 protagonist and attackers, ρ's learner, envs with history."""
+
+    protagonist: networks.ACParams  # π and μ, frozen
+    attackers: networks.ACParams  # the k adversaries that attacked at the end of phase 1, frozen, [k]
+    adapt: rma.AdaptState  # ρ and its optimizer
+    env_state: tasks.EnvState  # with the history ring buffer
+    key: jax.Array
+    iteration: jax.Array
+
+
+@dataclass(frozen=True)
+class Adapter:
+    """Phase 2's functions of one seed, as `Trainer`: init(phase-1 carry, key) (eager), init_seeds, chunk, and
+    evaluate(carry, keys) with the deployment policy π(s, ā, ρ(history))."""
+
+    cfg: TrainConfig
+    env: tasks.Env
+    init: Any
+    init_seeds: Any
+    chunk: Any
+    evaluate: Any
+    compiled: dict = field(default_factory=dict, repr=False)  # see `_compiled`
+
+
+def deployment_policy(cfg: TrainConfig, carry: AdaptCarry) -> pol.Policy:
+    return pol.Policy(params=carry.protagonist, rho=carry.adapt.rho, variant=cfg.method, history_len=cfg.history_len)
+
+
+@functools.lru_cache(maxsize=8)
+def make_adapt(cfg: TrainConfig) -> Adapter:
+    """Phase 2's programs for a REFORMA `cfg` (memoized like `make_train`)."""
+    if not cfg.is_reforma:
+        raise ValueError(f"phase 2 (the adaptation module) is REFORMA's; method is {cfg.method}")
+    env = tasks.Env(cfg.task_config(history=True))
+    reset_batch = jax.jit(jax.vmap(env.reset))
+    step_batch = jax.vmap(env.step)
+    variant, lr = cfg.method, cfg.adapt_lr
+
+    def init(phase1: TrainCarry, key: jax.Array) -> AdaptCarry:
+        k_rho, k_env, key = jax.random.split(key, 3)
+        adapt = rma.init_adapt(k_rho, cfg.history_len, cfg.ppo.latent_dim, variant, lr)
+        env_state = reset_batch(jax.random.split(k_env, cfg.num_envs))
+        attackers = herd.gather(phase1.herd, phase1.worst).params
+        return AdaptCarry(protagonist=phase1.learner.params, attackers=attackers, adapt=adapt, env_state=env_state,
+                          key=key, iteration=jnp.int32(0))
+
+    def init_seeds(phase1: TrainCarry, keys: jax.Array) -> AdaptCarry:
+        return stack([init(index(phase1, i), kk) for i, kk in enumerate(keys)])
+
+    def env_step(c: AdaptCarry, key: jax.Array):
+        """One env step: ρ takes an Adam step on MSE(ẑ_t, z_t) and the policy acts with its ẑ_t (DAgger)."""
+        s, prot = c.env_state, c.protagonist
+        w = jax.vmap(history.window)(s.history, s.t)
+        z = rma.factor_latent(prot, s.obs, rma.side_input(s.priv, s.prev_state, s.last_ap))
+        adapt, loss, z_hat = rma.adapt_step(c.adapt, prot, w, z, variant, lr)
+        action = networks.deterministic_action(prot, s.obs, z_hat)
+        a_adv, _, _ = rollout.adversary_act(c.attackers, s.obs[:, :tasks.STATE_DIM], key)
+        s2 = step_batch(s, action, a_adv)  # α: each episode's draw from U[0, 1.2 α_train]
+        stats = {"done": s2.done, "terminated": s2.terminated, "return": s2.metrics["last_return"]}
+        return c.replace(adapt=adapt, env_state=s2), (loss, stats)
+
+    def iteration(c: AdaptCarry, _):
+        key, k_steps = jax.random.split(c.key)
+        c, (loss, stats) = jax.lax.scan(env_step, c.replace(key=key), jax.random.split(k_steps, cfg.unroll))
+        return c.replace(iteration=c.iteration + 1), {"mse": jnp.mean(loss), **_episode_metrics(stats)}
+
+    def chunk(carry: AdaptCarry):
+        return jax.lax.scan(iteration, carry, None, length=cfg.iters_per_chunk)
+
+    def evaluate(carry: AdaptCarry, keys: jax.Array) -> jax.Array:
+        return rollout.episode_returns(env, pol.act_fn(deployment_policy(cfg, carry)), keys)
+
+    return Adapter(cfg=cfg, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
+
+
+def trace_latents(cfg: TrainConfig, carry: AdaptCarry, keys: jax.Array, alpha: jax.Array | None = None,
+                  steps: int | None = None) -> dict[str, jax.Array]:
+    """Deterministic episodes of the deployed policy (acting with ẑ) attacked by the run's worst adversary at each
+    episode's α (or `alpha` [steps] per step: a schedule), one seed: z_t [T, N, 8] (what μ would say, from e_t),
+    ẑ_t [T, N, 8], α [T, N] and alive [T, N] (before the first termination). For the phase-2 MSE on held-out
+    episodes, ẑ's read-out of α, and the latent plots of Fig. 4."""
+    env = tasks.Env(cfg.task_config(history=True))
+    T = steps or env.cfg.max_steps
+    prot, rho = carry.protagonist, carry.adapt.rho
+    worst = index(carry.attackers, 0)
+    sched = jnp.full((T,), jnp.nan) if alpha is None else jnp.asarray(alpha, jnp.float32)
+
+    def body(c, a_t):
+        s, alive = c
+        z = rma.factor_latent(prot, s.obs, rma.side_input(s.priv, s.prev_state, s.last_ap))
+        z_hat = rma.adapted_latent(prot, rho, rollout.obs_window(s), cfg.method)
+        a_alpha = jnp.where(jnp.isnan(a_t), s.alpha, a_t)
+        s2 = jax.vmap(lambda st, a, aa, al: env.step(st, a, aa, al))(
+            s, networks.deterministic_action(prot, s.obs, z_hat),
+            networks.deterministic_action(worst, s.obs[:, :tasks.STATE_DIM]), a_alpha)
+        return (s2, alive & ~s2.done), {"z": z, "z_hat": z_hat, "alpha": a_alpha, "alive": alive}
+
+    s0 = jax.vmap(env.reset)(keys)
+    _, out = jax.lax.scan(body, (s0, jnp.ones(keys.shape[0], bool)), sched)
+    return out
 
 
 def seed_keys_for(cfg: TrainConfig) -> jax.Array:
@@ -139,96 +259,52 @@ def seed_keys_for(cfg: TrainConfig) -> jax.Array:
     return jax.vmap(jax.random.PRNGKey)(jnp.arange(cfg.seeds) + cfg.seed)
 
 
-def versions() -> dict[str, Any]:
-    out: dict[str, Any] = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint", "numpy"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = None
-    out["backend"] = jax.default_backend()
-    out["devices"] = [d.device_kind for d in jax.devices()]
-    return out
-
-
-class _Interrupt:
-    """First Ctrl-C: finish the running chunk, checkpoint, exit. Second: abort at once."""
-
-    def __init__(self):
-        self.requested = False
-
-    def __enter__(self):
-        self._old = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum, frame):
-        if self.requested:
-            signal.signal(signal.SIGINT, self._old)
-            raise KeyboardInterrupt
-        self.requested = True
-        print("\nCtrl-C: finishing the current chunk, then saving a checkpoint (Ctrl-C again to abort).",
-              file=sys.stderr, flush=True)
-
-    def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self._old)
-
-
 def _mean(x: np.ndarray) -> float:
     x = np.asarray(x, np.float64)
     return float(np.nanmean(x)) if np.isfinite(x).any() else float("nan")
 
 
-def _seed_slice(tree: Any, i: int) -> Any:
-    return jax.tree.map(lambda x: x[i], tree)
+# --- the host loop --------------------------------------------------------------------------------------------
+def _compiled(program: Trainer | Adapter, carry: Any) -> tuple[Any, Any, float]:
+    """The seeds-vmapped chunk compiled for this carry's shapes (once per program and shapes: a resume in the same
+    process neither retraces nor recompiles), the jitted vmapped evaluation, and the compile seconds."""
+    key = (jax.tree.structure(carry), tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(carry)))
+    t0 = time.perf_counter()
+    if key not in program.compiled:
+        chunk = jax.jit(jax.vmap(program.chunk), donate_argnums=0).lower(carry).compile()
+        program.compiled[key] = (chunk, jax.jit(jax.vmap(program.evaluate, in_axes=(0, None))))
+    return (*program.compiled[key], time.perf_counter() - t0)
+@dataclass
+class _Phase:
+    """One training phase as the host loop sees it."""
+
+    name: str  # "phase1" / "phase2"
+    program: Any  # Trainer or Adapter
+    num_chunks: int
+    ckpt_dir: Path
+    metrics_path: Path
+    evals_path: Path
 
 
-def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True,
-        tensorboard: bool = False, max_chunks: int | None = None) -> dict[str, Any]:
-    """Train (or continue) the run in `run_dir`; returns the summary. `max_chunks` stops early (for tests:
-    an interrupted run), checkpointing as a Ctrl-C would."""
-    run_dir = Path(run_dir)
-    ckpt_dir = run_dir / "checkpoints"
-    t_start = time.perf_counter()
-    trainer = make_train(cfg)
-    seed_keys = seed_keys_for(cfg)
-    chunk_all = jax.jit(jax.vmap(trainer.chunk), donate_argnums=0)
-    eval_keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
-    eval_all = jax.jit(jax.vmap(trainer.evaluate, in_axes=(0, None)))
-
-    carry = trainer.init_seeds(seed_keys)
-    if resume:
-        saved = checkpoint.latest_step(ckpt_dir)
-        if saved is None:
-            raise checkpoint.CheckpointError(f"--resume: {ckpt_dir} holds no checkpoint")
-        expected = {k: v for k, v in cfg.to_dict().items() if k not in ("total_steps", "eval_every",
-                                                                         "checkpoint_every")}
-        carry, _, _ = checkpoint.restore(ckpt_dir, carry, expected_config=expected)
-    else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if checkpoint.latest_step(ckpt_dir) is not None:
-            raise checkpoint.CheckpointError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    (run_dir / "versions.json").write_text(json.dumps(versions(), indent=2))
-
+def _drive(cfg: TrainConfig, ph: _Phase, carry: Any, run_dir: Path, *, progress_bar: bool, writer: Any,
+           max_chunks: int | None, t_start: float, eval_keys: jax.Array, label: str) -> tuple[Any, dict[str, Any]]:
+    """Run the chunks of one phase from the carry's iteration to the end (or an interrupt): log every iteration to
+    `metrics_path`, evaluate every `eval_every` chunks, checkpoint periodically, at the end and on Ctrl-C."""
+    compiled, eval_all, compile_s = _compiled(ph.program, carry)
     done_iters = int(np.asarray(carry.iteration)[0])
     start_chunk = done_iters // cfg.iters_per_chunk
-    metrics_path = run_dir / "metrics.jsonl"
-    rows = [json.loads(r) for r in metrics_path.read_text().splitlines()] if metrics_path.exists() else []
+    rows = [json.loads(r) for r in ph.metrics_path.read_text().splitlines()] if ph.metrics_path.exists() else []
     rows = [r for r in rows if r.get("iteration", 0) <= done_iters]  # drop rows past the checkpoint
-    metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    writer = _tb_writer(run_dir) if tensorboard else None
-
-    t0 = time.perf_counter()
-    compiled = chunk_all.lower(carry).compile()
-    compile_s = time.perf_counter() - t0
+    ph.metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    evals = json.loads(ph.evals_path.read_text()) if ph.evals_path.exists() else []
     steps_per_chunk = cfg.steps_per_iter * cfg.iters_per_chunk
-    bar = _progress(progress, cfg.num_chunks * steps_per_chunk, start_chunk * steps_per_chunk)
-    evals: list[dict[str, Any]] = []
-    interrupted = False
-    train_s = 0.0
-    last_chunk = start_chunk
-    with _Interrupt() as intr, metrics_path.open("a") as log:
-        for c in range(start_chunk, cfg.num_chunks):
+    evals = [e for e in evals if e["env_steps"] <= start_chunk * steps_per_chunk]  # kept across a resume
+
+    bar = runlog.progress(progress_bar, ph.num_chunks * steps_per_chunk, start_chunk * steps_per_chunk, label)
+    interrupted, train_s, last_chunk = False, 0.0, start_chunk
+    herd_rows = ph.name == "phase1" and cfg.has_herd
+    with runlog.Interrupt() as intr, ph.metrics_path.open("a") as log:
+        for c in range(start_chunk, ph.num_chunks):
             t0 = time.perf_counter()
             carry, m = compiled(carry)
             m = jax.device_get(m)  # the one host round-trip of a chunk
@@ -241,7 +317,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
                        "wall_s": round(time.perf_counter() - t_start, 3)}
                 row.update({k: _mean(v[:, i]) for k, v in m.items() if v.ndim == 2})
                 row["return_per_seed"] = [float(x) for x in m["return"][:, i]]
-                if cfg.has_herd and it % cfg.score_every == 0:  # per seed: every adversary's score, the worst k
+                if herd_rows and it % cfg.score_every == 0:  # per seed: every adversary's score, the worst k
                     row["adv_scores"] = np.asarray(m["adv_scores"][:, i]).round(4).tolist()
                     row["worst"] = np.asarray(m["worst"][:, i]).tolist()
                 log.write(json.dumps(row) + "\n")
@@ -249,91 +325,121 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
                 if writer is not None:
                     for k, v in row.items():
                         if isinstance(v, float):
-                            writer.add_scalar(k, v, row["env_steps"])
+                            writer.add_scalar(f"{ph.name}/{k}", v, row["env_steps"])
             log.flush()
-            sps = steps_per_chunk * cfg.seeds / dt
-            post = {"return": f"{rows[-1]['return']:.3f}", "SPS": f"{sps:.3g}"}
-            if cfg.eval_every and (c + 1) % cfg.eval_every == 0 and c + 1 < cfg.num_chunks:
-                ev = np.asarray(eval_all(carry.learner.params, eval_keys))
+            post = {"return": f"{rows[-1]['return']:.3f}", "SPS": f"{steps_per_chunk * cfg.seeds / dt:.3g}"}
+            if "mse" in rows[-1]:
+                post["mse"] = f"{rows[-1]['mse']:.4f}"
+            if cfg.eval_every and (c + 1) % cfg.eval_every == 0 and c + 1 < ph.num_chunks:
+                ev = np.asarray(eval_all(carry, eval_keys))
                 evals.append({"env_steps": (c + 1) * steps_per_chunk, "wall_s": time.perf_counter() - t_start,
                               "train_s": train_s + compile_s, "return_per_seed": ev.mean(1).tolist()})
                 post["eval"] = f"{ev.mean():.3f}"
             bar.update(steps_per_chunk)
             bar.set_postfix(post)
-            stop = intr.requested or (max_chunks is not None and c + 1 - start_chunk >= max_chunks)
-            if stop or (c + 1) % cfg.checkpoint_every == 0 or c + 1 == cfg.num_chunks:
-                checkpoint.save(ckpt_dir, (c + 1) * cfg.iters_per_chunk, carry, cfg.to_dict())
+            # max_chunks (tests) interrupts a phase only before its end; a Ctrl-C always stops (also before phase 2)
+            stop = intr.requested or (max_chunks is not None and c + 1 - start_chunk >= max_chunks
+                                      and c + 1 < ph.num_chunks)
+            if stop or (c + 1) % cfg.checkpoint_every == 0 or c + 1 == ph.num_chunks:
+                checkpoint.save(ph.ckpt_dir, (c + 1) * cfg.iters_per_chunk, carry, cfg.to_dict())
             if stop:
                 interrupted = True
                 break
     bar.close()
+    ev = np.asarray(eval_all(carry, eval_keys)).mean(axis=1)  # [seeds]
+    if not evals or evals[-1]["env_steps"] != last_chunk * steps_per_chunk:
+        evals.append({"env_steps": last_chunk * steps_per_chunk, "wall_s": time.perf_counter() - t_start,
+                      "train_s": train_s + compile_s, "return_per_seed": ev.tolist()})
+    ph.evals_path.write_text(json.dumps(evals, indent=2))
+    curve = run_dir / ("learning_curve.png" if ph.name == "phase1" else "learning_curve_phase2.png")
+    title = f"{cfg.task} / {cfg.method} / {cfg.controller}, {cfg.seeds} seed(s)" + (
+        ", phase 2 (ρ; policy acts with ẑ)" if ph.name == "phase2" else "")
+    runlog.plot(curve, rows, evals, title)
+    stats = {"env_steps_per_seed": last_chunk * steps_per_chunk, "compile_s": compile_s, "train_s": train_s,
+             "env_steps_per_s": (last_chunk - start_chunk) * steps_per_chunk * cfg.seeds / max(train_s, 1e-9),
+             "interrupted": interrupted, "resumed_from_iteration": done_iters, "return_per_seed": ev.tolist()}
+    if ph.name == "phase2":
+        stats["mse_last"] = rows[-1]["mse"] if rows else float("nan")
+    return carry, stats
+
+
+def _restore(ckpt_dir: Path, template: Any, cfg: TrainConfig) -> Any:
+    expected = {k: v for k, v in cfg.to_dict().items() if k not in ("total_steps", "adapt_steps", "eval_every",
+                                                                     "checkpoint_every")}
+    carry, _, _ = checkpoint.restore(ckpt_dir, template, expected_config=expected)
+    return carry
+
+
+def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True,
+        tensorboard: bool = False, max_chunks: int | None = None) -> dict[str, Any]:
+    """Train (or continue) the run in `run_dir`; returns the summary. REFORMA runs phase 1, then phase 2; a resume
+    continues whichever phase was running. `max_chunks` stops early (for tests: an interrupted run),
+    checkpointing as a Ctrl-C would."""
+    run_dir = Path(run_dir)
+    t_start = time.perf_counter()
+    seed_keys = seed_keys_for(cfg)
+    eval_keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
+    ckpt1, ckpt2 = run_dir / "checkpoints", run_dir / "checkpoints_phase2"
+    if resume:
+        if checkpoint.latest_step(ckpt1) is None:
+            raise checkpoint.CheckpointError(f"--resume: {ckpt1} holds no checkpoint")
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if checkpoint.latest_step(ckpt1) is not None:
+            raise checkpoint.CheckpointError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
+    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    (run_dir / "versions.json").write_text(json.dumps(versions(), indent=2))
+    writer = runlog.tb_writer(run_dir) if tensorboard else None
+    kw = dict(progress_bar=progress, writer=writer, max_chunks=max_chunks, t_start=t_start, eval_keys=eval_keys)
+
+    trainer = make_train(cfg)
+    carry = trainer.init_seeds(seed_keys)
+    in_phase2 = cfg.is_reforma and checkpoint.latest_step(ckpt2) is not None
+    summary: dict[str, Any] = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller,
+                               "seeds": cfg.seeds, "eval_episodes": cfg.eval_episodes}
+    if resume:
+        carry = _restore(ckpt1, carry, cfg)
+    p1 = _Phase("phase1", trainer, cfg.num_chunks, ckpt1, run_dir / "metrics.jsonl", run_dir / "evals.json")
+    if not in_phase2:
+        carry, s1 = _drive(cfg, p1, carry, run_dir, label="phase 1 env steps/seed" if cfg.is_reforma
+                           else "env steps/seed", **kw)
+        summary["phase1"] = s1
+    interrupted = not in_phase2 and summary["phase1"]["interrupted"]
+    if cfg.is_reforma and not interrupted:
+        adapter = make_adapt(cfg)
+        carry2 = adapter.init_seeds(carry, jax.vmap(jax.random.fold_in, in_axes=(0, None))(seed_keys, 2))
+        if in_phase2:
+            carry2 = _restore(ckpt2, carry2, cfg)
+        p2 = _Phase("phase2", adapter, cfg.adapt_iters // cfg.iters_per_chunk, ckpt2,
+                    run_dir / "metrics_phase2.jsonl", run_dir / "evals_phase2.json")
+        carry2, s2 = _drive(cfg, p2, carry2, run_dir, label="phase 2 env steps/seed", **kw)
+        summary["phase2"] = s2
+        interrupted = s2["interrupted"]
+        policies = deployment_policy(cfg, carry2)
+    else:
+        policies = pol.Policy(params=carry.learner.params)
     if writer is not None:
         writer.close()
-
-    ev = np.asarray(eval_all(carry.learner.params, eval_keys))  # [seeds, episodes]
-    per_seed = ev.mean(axis=1)
-    evals.append({"env_steps": last_chunk * steps_per_chunk, "wall_s": time.perf_counter() - t_start,
-                  "train_s": train_s + compile_s, "return_per_seed": per_seed.tolist()})
-    (run_dir / "evals.json").write_text(json.dumps(evals, indent=2))
-    meta = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller, "config": cfg.to_dict()}
-    for i in range(cfg.seeds):
-        export_policy(run_dir / f"policy_seed{i}", _seed_slice(carry.learner.params, i), {**meta, "seed_index": i})
-    _plot(run_dir, rows, evals, cfg)
-    summary = {
-        "task": cfg.task, "method": cfg.method, "controller": cfg.controller, "seeds": cfg.seeds,
-        "env_steps_per_seed": last_chunk * steps_per_chunk, "normalized_return_mean": float(per_seed.mean()),
-        "normalized_return_std": float(per_seed.std()), "normalized_return_per_seed": per_seed.tolist(),
-        "eval_episodes": cfg.eval_episodes, "wall_s": time.perf_counter() - t_start, "compile_s": compile_s,
-        "train_s": train_s, "env_steps_per_s": (last_chunk - start_chunk) * steps_per_chunk * cfg.seeds
-        / max(train_s, 1e-9), "interrupted": interrupted, "resumed_from_iteration": done_iters,
-    }
+    final = summary["phase2" if "phase2" in summary else "phase1"]
+    if not (cfg.is_reforma and "phase2" not in summary):  # a REFORMA policy deploys only after phase 2
+        meta = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller, "config": cfg.to_dict()}
+        for i in range(cfg.seeds):
+            pol.export_policy(run_dir / f"policy_seed{i}", index(policies, i), {**meta, "seed_index": i})
+    per_seed = np.asarray(final["return_per_seed"])
+    summary.update({
+        "normalized_return_mean": float(per_seed.mean()), "normalized_return_std": float(per_seed.std()),
+        "normalized_return_per_seed": per_seed.tolist(), "deployed": "phase2" in summary or not cfg.is_reforma,
+        "env_steps_per_seed": summary.get("phase1", {}).get("env_steps_per_seed"),
+        "wall_s": time.perf_counter() - t_start,
+        "compile_s": sum(summary[p]["compile_s"] for p in ("phase1", "phase2") if p in summary),
+        "train_s": sum(summary[p]["train_s"] for p in ("phase1", "phase2") if p in summary),
+        "interrupted": interrupted, "resumed_from_iteration": summary.get("phase1", {}).get("resumed_from_iteration"),
+    })
+    done = sum(summary[p]["env_steps_per_seed"] - summary[p]["resumed_from_iteration"] * cfg.steps_per_iter
+               for p in ("phase1", "phase2") if p in summary)
+    summary["env_steps_per_s"] = done * cfg.seeds / max(summary["train_s"], 1e-9)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def _progress(enabled: bool, total: int, initial: int):
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, unit="step", unit_scale=True, disable=not enabled,
-                dynamic_ncols=True, desc="env steps/seed")
-
-
-def _tb_writer(run_dir: Path):
-    try:
-        from tensorboardX import SummaryWriter
-    except ImportError:
-        raise SystemExit("--tensorboard needs tensorboardX: pip install 'reforma_jax[tensorboard]'") from None
-    return SummaryWriter(str(run_dir / "tb"))
-
-
-def _plot(run_dir: Path, rows: list[dict], evals: list[dict], cfg: TrainConfig) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    if rows:
-        x = np.array([r["env_steps"] for r in rows])
-        y = np.array([r["return_per_seed"] for r in rows], dtype=float)
-        for s in range(y.shape[1]):
-            ax.plot(x, y[:, s], lw=0.6, alpha=0.4, color="C0")
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # iterations in which no episode ended
-            mean = np.nanmean(y, axis=1)
-        ax.plot(x, mean, color="C0", label="training episodes (stochastic)")
-    if evals:
-        ax.plot([e["env_steps"] for e in evals], [np.mean(e["return_per_seed"]) for e in evals], "o-", color="C1",
-                label="evaluation (deterministic)")
-    ax.set_xlabel("env steps per seed")
-    ax.set_ylabel("normalized return")
-    ax.set_title(f"{cfg.task} / {cfg.method} / {cfg.controller}, {cfg.seeds} seed(s)")
-    ax.set_ylim(0, 1)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(run_dir / "learning_curve.png", dpi=120)
-    plt.close(fig)
 
 
 # --- CLI ------------------------------------------------------------------------------------------------------
@@ -341,13 +447,14 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m reforma_jax.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("task", help=f"one of: {', '.join(tasks.TASKS)}")
-    p.add_argument("--method", default=None, help="ppo (default), rarl, rolah (reforma, reforma-n: not yet)")
-    p.add_argument("--herd-size", type=int, default=None, help="m adversaries (rarl 1, rolah 10)")
+    p.add_argument("--method", default=None, help=f"{', '.join(METHODS)} (default {DEFAULT_METHOD})")
+    p.add_argument("--herd-size", type=int, default=None, help="m adversaries (rarl 1, rolah/reforma 10)")
     p.add_argument("--worst-k", default=None, help="k worst adversaries that attack: an integer or e.g. 30%%")
     p.add_argument("--alpha", type=float, default=None, help="NR-MDP adversary strength α in [0, 1]")
     p.add_argument("--seeds", type=int, default=None, help="independent runs, vmapped in one program")
     p.add_argument("--seed", type=int, default=None, help="base PRNG seed")
-    p.add_argument("--steps", type=float, default=None, help="env steps per seed, e.g. 3e7")
+    p.add_argument("--steps", type=float, default=None, help="env steps per seed, e.g. 3e7 (REFORMA: phase 1)")
+    p.add_argument("--adapt-steps", type=float, default=None, help="REFORMA phase 2 (ρ) env steps per seed")
     p.add_argument("--num-envs", type=int, default=None, help="envs per seed")
     p.add_argument("--controller", default=None, help="parity (default, the paper's environment) or cascade")
     p.add_argument("--preset", default="auto", help=f"auto (by backend), {', '.join(PRESETS)}")
@@ -367,10 +474,11 @@ def main(argv: list[str] | None = None) -> int:
              "controller": args.controller, "herd_size": args.herd_size, "worst_k": args.worst_k,
              "alpha": args.alpha}
     overrides: dict[str, Any] = {k: v for k, v in given.items() if v is not None}
-    if args.steps is not None:
-        if not (math.isfinite(args.steps) and args.steps >= 1 and args.steps == int(args.steps)):
-            parser.error(f"--steps must be a positive whole number, got {args.steps:g}")
-        overrides["total_steps"] = int(args.steps)
+    for flag, key, val in (("--steps", "total_steps", args.steps), ("--adapt-steps", "adapt_steps", args.adapt_steps)):
+        if val is not None:
+            if not (math.isfinite(val) and val >= 1 and val == int(val)):
+                parser.error(f"{flag} must be a positive whole number, got {val:g}")
+            overrides[key] = int(val)
     for item in args.set:
         if "=" not in item:
             parser.error(f"--set expects KEY=VALUE, got {item!r}")
@@ -384,20 +492,22 @@ def main(argv: list[str] | None = None) -> int:
             if not cfg_path.is_file():
                 parser.error(f"--resume: {run_dir} is not a run directory (no config.json)")
             saved = json.loads(cfg_path.read_text())
-            extra = set(overrides) - {"task", "total_steps"}
+            extra = set(overrides) - {"task", "total_steps", "adapt_steps"}
             if extra or saved["task"] != args.task:
-                parser.error(f"--resume continues the saved config; only --steps may change (got {sorted(extra)}"
+                parser.error(f"--resume continues the saved config; only --steps and --adapt-steps may change (got "
+                             f"{sorted(extra)}"
                              f"{', task ' + args.task if saved['task'] != args.task else ''})")
-            saved.update({k: v for k, v in overrides.items() if k == "total_steps"})
+            saved.update({k: v for k, v in overrides.items() if k in ("total_steps", "adapt_steps")})
             cfg = TrainConfig.from_dict(saved)
         else:
             preset = auto_preset() if args.preset == "auto" else args.preset
-            cfg = build_config(preset, overrides)
+            cfg = build_config(preset, {"method": DEFAULT_METHOD, **overrides})
             run_dir = Path(args.out or f"runs/{cfg.task}-{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}")
     except (ValueError, TypeError) as e:
         parser.error(str(e))
     print(f"reforma_jax: {cfg.task} / {cfg.method} / {cfg.controller}: {cfg.seeds} seed(s) x {cfg.num_envs} envs, "
-          f"{cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,} env steps/seed on "
+          f"{cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,} env steps/seed"
+          + (f" + {cfg.adapt_iters * cfg.steps_per_iter:,} in phase 2 (ρ)" if cfg.is_reforma else "") + " on "
           f"{jax.devices()[0].device_kind} -> {run_dir}", flush=True)
     try:
         s = run(cfg, run_dir, resume=bool(args.resume), progress=not args.no_progress, tensorboard=args.tensorboard)

@@ -9,6 +9,7 @@ import pytest
 
 from reforma_jax import tasks, train
 from reforma_jax.config import build_config
+from reforma_jax.policy import Policy
 from reforma_jax.rl import attack, herd, networks, ppo, rollout
 from reforma_jax.sim.params import PRIV_DIM
 
@@ -93,7 +94,7 @@ def test_rarl_is_the_m1_case_and_crn_scoring():
     # common random numbers: a herd of identical adversaries scores identically, episode by episode
     same = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], (3,) + x.shape[1:]), carry.herd.params)
     keys = jax.random.split(jax.random.PRNGKey(9), 4)
-    act = functools.partial(networks.deterministic_action, carry.learner.params)
+    act = rollout.training_act(carry.learner.params)
     per_ep = jax.jit(jax.vmap(lambda p: rollout.episode_returns(
         tr.env, act, keys, adversary=functools.partial(networks.deterministic_action, p))))(same)
     per_ep = np.asarray(per_ep)
@@ -107,7 +108,7 @@ def test_learned_adversary_lowers_frozen_protagonist_return():
     2 s episodes starting at the target, nominal drone, α = 0.8.)"""
     env = tasks.make("hover", randomize=False, episode_s=2.0, start_halfwidth=0.0)
     cfg = ppo.PPOConfig(num_minibatches=2, num_epochs=4, actor_hidden=(16, 16), critic_hidden=(16, 16), lr=3e-3)
-    prot = networks.init_params(jax.random.PRNGKey(1), tasks.OBS_DIM, 0, tasks.ACT_DIM, cfg.network)
+    prot = Policy(networks.init_params(jax.random.PRNGKey(1), tasks.OBS_DIM, 0, tasks.ACT_DIM, cfg.network))
     fn = attack.make_attack(env, cfg, num_envs=256, unroll=16, iterations=40)
     fresh_state = ppo.init_train_state(jax.random.PRNGKey(5), tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, cfg)
     adv, train_ret = jax.jit(fn)(prot, fresh_state, jax.random.PRNGKey(5), jnp.float32(0.8))

@@ -25,7 +25,8 @@ def _tiny(**over):
     (["hover", "--num-envs", "0"], "num-envs must be >= 1"),
     (["hover", "--num-envs", "15", "--preset", "tiny", "--set", "unroll=1"], "not divisible by num_minibatches"),
     (["hover", "--method", "sac"], "unknown method 'sac'; valid: ppo"),
-    (["hover", "--method", "reforma"], "not implemented yet"),
+    (["hover", "--method", "reforma", "--set", "history_len=20"], "history-len must be >= 40"),
+    (["hover", "--method", "ppo", "--set", "latent_dim=8"], "latent_dim is REFORMA's"),
     (["hovr"], "unknown task 'hovr'; valid: hover, gate, hover-takeoff"),
     (["hover", "--controller", "pid"], "unknown controller mode"),
     (["hover", "--set", "lr=-1"], "lr > 0"),
@@ -98,11 +99,11 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="num_envs"):
         train.run(_tiny(seeds=2, num_envs=32), tmp_path / "part", progress=False, resume=True)
     # the exported policy reproduces the trained policy's deterministic evaluation
-    params, meta = load_policy(tmp_path / "full" / "policy_seed1")
+    policy, meta = load_policy(tmp_path / "full" / "policy_seed1")
     assert meta["task"] == "hover" and meta["obs_dim"] == 20
     env = train.make_train(cfg).env
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
-    ret = jax.jit(lambda k: rollout.episode_returns(env, act_fn(params), k))(keys)
+    ret = jax.jit(lambda k: rollout.episode_returns(env, act_fn(policy), k))(keys)
     assert float(jnp.mean(ret)) == pytest.approx(full["normalized_return_per_seed"][1], abs=1e-5)
 
 
@@ -115,7 +116,7 @@ def test_tiny_hover_run_learns(tmp_path):
                                 "num_epochs": 4})
     tr = train.make_train(cfg)
     keys = jax.random.split(jax.random.PRNGKey(7), cfg.eval_episodes)
-    untrained = jax.jit(lambda k: tr.evaluate(tr.init(jax.random.PRNGKey(0)).learner.params, k))(keys)
+    untrained = jax.jit(lambda k: tr.evaluate(tr.init(jax.random.PRNGKey(0)), k))(keys)
     s = train.run(cfg, tmp_path / "learn", progress=False)
     print(f"\nuntrained {float(untrained.mean()):.3f} → trained {s['normalized_return_mean']:.3f} "
           f"after {s['env_steps_per_seed']:,} env steps ({s['wall_s']:.0f} s)")

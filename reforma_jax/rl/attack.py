@@ -1,19 +1,20 @@
 """The learned-adversary attack (paper §IV-B): a fresh adversary trained by the shared PPO core to minimize a
-frozen protagonist's return at a given α, then evaluated deterministically. Several adversary seeds are
-vmapped; the strongest counts (a weak attack must not flatter a policy)."""
+frozen, deployed protagonist's return at a given α, then evaluated deterministically. Several adversary seeds
+are vmapped; the strongest counts (a weak attack must not flatter a policy)."""
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 
+from reforma_jax import policy as pol
 from reforma_jax import tasks
-from reforma_jax.rl import networks, ppo, rollout
+from reforma_jax.rl import herd, networks, ppo, rollout
 from reforma_jax.rl.networks import ACParams
+from reforma_jax.sim.params import PRIV_DIM
 
 
 @flax.struct.dataclass
@@ -23,17 +24,20 @@ class AttackCarry:
     key: jax.Array
 
 
+def fresh_adversaries(key: jax.Array, n: int, cfg: ppo.PPOConfig) -> ppo.TrainState:
+    """n untrained adversaries (obs s_t, critic e_t, 4 actions) stacked on a leading axis; eager."""
+    return herd.init_herd(key, n, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, cfg)
+
+
 def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int) -> Any:
-    """→ attack(protagonist params, adversary, key, alpha) → (trained adversary, mean training return per iteration).
+    """→ attack(policy, adversary, key, alpha) → (trained adversary, mean training return per iteration).
 
-    `adversary` is a fresh `ppo.TrainState` (obs s_t, priv e_t, 4 actions) made outside the jitted program, e.g.
-    `herd.init_herd(key, n_seeds, ...)` for a vmapped set of seeds.
-
-    The protagonist acts deterministically (as deployed) and is never updated; the adversary sees s_t and gets
-    −r. α is a traced argument: one compiled program serves every α of a sweep.
+    `policy` is the frozen `policy.Policy` under attack (acting as deployed); `adversary` a fresh `ppo.TrainState`
+    made outside the jitted program (`fresh_adversaries`, vmap for several seeds). The adversary sees s_t and
+    gets −r. α is a traced argument: one compiled program serves every α of a sweep.
     """
 
-    def attack(prot: ACParams, adversary: ppo.TrainState, key: jax.Array, alpha: jax.Array):
+    def attack(policy: pol.Policy, adversary: ppo.TrainState, key: jax.Array, alpha: jax.Array):
         k_env, key = jax.random.split(key)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
 
@@ -41,8 +45,8 @@ def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, 
             key, k_roll, k_upd = jax.random.split(c.key, 3)
             adv1 = jax.tree.map(lambda x: x[None], c.adversary.params)  # one adversary group = all envs
             # α overrides each episode's own draw, so the attack's strength is exactly `alpha`
-            s, _, tr_adv, stats = rollout.collect(env, prot, c.env_state, k_roll, unroll, adv1,
-                                                  deterministic_protagonist=True, alpha=alpha)
+            s, _, tr_adv, stats = rollout.collect(env, None, c.env_state, k_roll, unroll, adv1,
+                                                  frozen_act=pol.act_fn(policy), alpha=alpha)
             adversary, _ = ppo.update(c.adversary, jax.tree.map(lambda x: x[0], tr_adv), k_upd, cfg)
             n = jnp.maximum(jnp.sum(stats["done"]), 1)
             ret = jnp.sum(stats["return"] * stats["done"]) / n
@@ -54,9 +58,25 @@ def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, 
     return attack
 
 
-def attacked_returns(env: tasks.Env, prot: ACParams, adversary: ACParams, keys: jax.Array,
+def attacked_returns(env: tasks.Env, policy: pol.Policy, adversary: ACParams, keys: jax.Array,
                      alpha: jax.Array) -> jax.Array:
-    """Deterministic normalized returns [N] of the protagonist under the (deterministic) adversary at α."""
-    act = functools.partial(networks.deterministic_action, prot)
-    adv = functools.partial(networks.deterministic_action, adversary)
-    return rollout.episode_returns(env, act, keys, adversary=adv, alpha=alpha)
+    """Deterministic normalized returns [N] of the policy under the (deterministic) adversary at α."""
+    adv = lambda s: networks.deterministic_action(adversary, s)  # noqa: E731
+    return rollout.episode_returns(env, pol.act_fn(policy), keys, adversary=adv, alpha=alpha)
+
+
+def make_strongest_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int,
+                          eval_keys: jax.Array) -> Any:
+    """→ strongest(policy, adversaries [n], keys [n], alpha) → mean return [n] of the policy against each of n
+    freshly trained adversary seeds on the evaluation episodes `eval_keys` (the attack's result is the min).
+
+    Pure and jittable; vmap it over a stack of policies (e.g. the seeds of a run) with `in_axes=(0, 0, 0, None)`.
+    The budget per adversary seed is iterations × num_envs × unroll env steps.
+    """
+    attack = make_attack(env, cfg, num_envs, unroll, iterations)
+
+    def strongest(policy: pol.Policy, adversaries: ppo.TrainState, keys: jax.Array, alpha: jax.Array) -> jax.Array:
+        trained, _ = jax.vmap(attack, in_axes=(None, 0, 0, None))(policy, adversaries, keys, alpha)
+        return jax.vmap(lambda a: jnp.mean(attacked_returns(env, policy, a, eval_keys, alpha)))(trained.params)
+
+    return strongest

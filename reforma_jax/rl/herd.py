@@ -15,21 +15,17 @@ import jax
 import jax.numpy as jnp
 
 from reforma_jax.rl import ppo
+from reforma_jax.treeutil import stack
 
 
 def init_herd(key: jax.Array, m: int, obs_dim: int, priv_dim: int, act_dim: int, cfg: ppo.PPOConfig) -> ppo.TrainState:
     """m fresh adversaries stacked on a leading axis.
 
-    Initialized one by one, eagerly, then stacked: a jitted `vmap` of the flax init over ≥ 10 learners was seen to
-    deadlock XLA:CPU (jax 0.10.2, 2 cores), and initialization runs once, so nothing is lost.
+    Initialized one by one (one compiled init, called m times), then stacked: a jitted `vmap` of the flax init over
+    ≥ 10 learners was seen to deadlock XLA:CPU (jax 0.10.2, 2 cores), and initialization runs once.
     """
-    members = [ppo.init_train_state(k, obs_dim, priv_dim, act_dim, cfg) for k in jax.random.split(key, m)]
+    members = [ppo.init_train_state_jit(k, obs_dim, priv_dim, act_dim, cfg) for k in jax.random.split(key, m)]
     return stack(members)
-
-
-def stack(trees: list) -> ppo.TrainState:
-    """Stack equal-structure pytrees on a new leading axis."""
-    return jax.tree.map(lambda *x: jnp.stack(x), *trees)
 
 
 def worst_k(scores: jax.Array, k: int) -> jax.Array:

@@ -34,6 +34,10 @@ class NetworkConfig:
     # Floor on the normalizer std: a (near-)constant obs feature would otherwise get std=1e-6 (brax's
     # default floor) and float rounding in its mean would be amplified by 1e6.
     obs_std_min: float = struct.field(pytree_node=False, default=1e-2)
+    # REFORMA: the actor also takes a latent z [latent_dim] (from the factor encoder μ in phase 1, from the
+    # adaptation module ρ when deployed; rl/rma.py). 0: a memoryless policy of obs only (PPO, RARL, ROLAH).
+    latent_dim: int = struct.field(pytree_node=False, default=0)
+    encoder_hidden: tuple[int, ...] = struct.field(pytree_node=False, default=(256, 128))
 
 
 class MLP(nn.Module):
@@ -85,6 +89,7 @@ class ACParams:
     actor: Params
     critic: Params
     obs_norm: running_statistics.RunningStatisticsState
+    encoder: Params | None  # REFORMA's factor encoder μ (rl/rma.py); None without a latent
     # Static: the architecture travels with the params so the apply functions need no config argument.
     cfg: NetworkConfig = struct.field(pytree_node=False)
 
@@ -102,13 +107,13 @@ def init_params(key: jax.Array, obs_dim: int, priv_dim: int, act_dim: int,
     """Fresh parameters and an identity obs normalizer (mean 0, std 1). Vmappable over `key`."""
     cfg = NetworkConfig() if cfg is None else cfg
     k_actor, k_critic = jax.random.split(key)
-    actor = _actor(cfg, act_dim).init(k_actor, jnp.zeros((obs_dim,)))
+    actor = _actor(cfg, act_dim).init(k_actor, jnp.zeros((obs_dim + cfg.latent_dim,)))
     critic = _critic(cfg).init(k_critic, jnp.zeros((obs_dim + priv_dim,)))
     obs_norm = running_statistics.init_state(jnp.zeros((obs_dim,), jnp.float32))
     # brax leaves `std_eps` a float64 scalar outside jit; make every float leaf float32, as after `update`.
     obs_norm = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
                             else x, obs_norm)
-    return ACParams(actor=actor, critic=critic, obs_norm=obs_norm, cfg=cfg)
+    return ACParams(actor=actor, critic=critic, obs_norm=obs_norm, encoder=None, cfg=cfg)
 
 
 def normalize_obs(params: ACParams, obs: jax.Array) -> jax.Array:
@@ -122,9 +127,16 @@ def update_obs_norm(params: ACParams, obs: jax.Array) -> ACParams:
     return params.replace(obs_norm=obs_norm)
 
 
-def _dist(params: ACParams, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _dist(params: ACParams, obs: jax.Array, z: jax.Array | None) -> tuple[jax.Array, jax.Array]:
     act_dim = params.actor["params"]["log_std"].shape[-1]
-    mean, log_std = _actor(params.cfg, act_dim).apply(params.actor, normalize_obs(params, obs))
+    x = normalize_obs(params, obs)
+    if params.cfg.latent_dim:
+        if z is None:
+            raise ValueError(f"this policy takes a latent z [{params.cfg.latent_dim}] (REFORMA) besides obs")
+        x = jnp.concatenate([x, z.astype(x.dtype)], axis=-1)
+    elif z is not None:
+        raise ValueError("this policy has no latent input (latent_dim = 0) but got z")
+    mean, log_std = _actor(params.cfg, act_dim).apply(params.actor, x)
     return mean, jnp.broadcast_to(log_std, mean.shape)
 
 
@@ -137,21 +149,22 @@ def _log_prob_from_dist(mean: jax.Array, log_std: jax.Array, raw: jax.Array) -> 
     return base - log_det
 
 
-def sample_action(params: ACParams, obs: jax.Array,
-                  key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+def sample_action(params: ACParams, obs: jax.Array, key: jax.Array,
+                  z: jax.Array | None = None) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Sample from the tanh-Gaussian policy.
 
     Args:
       params: actor-critic parameters (unstacked; vmap for a herd).
       obs: [..., obs_dim] raw (unnormalized) actor observation.
       key: PRNG key.
+      z: [..., latent_dim] latent for a REFORMA policy (None otherwise).
 
     Returns:
       action [..., act_dim] in [-1, 1], raw pre-tanh sample [..., act_dim], log_prob [...] of `action`
       under the squashed distribution (tanh Jacobian included). Store `raw` for PPO: recomputing the
       log-prob from atanh(action) is ill-conditioned near +-1.
     """
-    mean, log_std = _dist(params, obs)
+    mean, log_std = _dist(params, obs, z)
     # Drawn flat and reshaped: same distribution, but XLA:CPU compiles threefry over a small odd minor dim
     # (e.g. [B, 3]) many times slower than over a flat vector.
     noise = jax.random.normal(key, (math.prod(mean.shape),), mean.dtype).reshape(mean.shape)
@@ -159,15 +172,15 @@ def sample_action(params: ACParams, obs: jax.Array,
     return jnp.tanh(raw), raw, _log_prob_from_dist(mean, log_std, raw)
 
 
-def deterministic_action(params: ACParams, obs: jax.Array) -> jax.Array:
-    """obs [..., obs_dim] -> tanh(mean) [..., act_dim] (the mode of the base Gaussian, squashed)."""
-    mean, _ = _dist(params, obs)
+def deterministic_action(params: ACParams, obs: jax.Array, z: jax.Array | None = None) -> jax.Array:
+    """obs [..., obs_dim] (and z for REFORMA) -> tanh(mean) [..., act_dim] (the base Gaussian's mode, squashed)."""
+    mean, _ = _dist(params, obs, z)
     return jnp.tanh(mean)
 
 
-def log_prob(params: ACParams, obs: jax.Array, raw: jax.Array) -> jax.Array:
+def log_prob(params: ACParams, obs: jax.Array, raw: jax.Array, z: jax.Array | None = None) -> jax.Array:
     """Squashed-distribution log-prob [...] of tanh(raw), raw [..., act_dim] the pre-tanh sample."""
-    mean, log_std = _dist(params, obs)
+    mean, log_std = _dist(params, obs, z)
     return _log_prob_from_dist(mean, log_std, raw)
 
 

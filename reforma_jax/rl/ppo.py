@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from reforma_jax.rl import networks
+from reforma_jax.rl import networks, rma
 from reforma_jax.rl.networks import ACParams, NetworkConfig
 
 Metrics = dict[str, jax.Array]
@@ -42,11 +42,15 @@ class PPOConfig:
     actor_hidden: tuple[int, ...] = _static((64, 64))
     critic_hidden: tuple[int, ...] = _static((128, 128))
     init_log_std: float = _static(-0.5)
+    # REFORMA phase 1: a factor encoder μ (256, 128) → latent_dim feeds the actor (rl/rma.py); 0 = none.
+    latent_dim: int = _static(0)
+    encoder_hidden: tuple[int, ...] = _static((256, 128))
 
     @property
     def network(self) -> NetworkConfig:
         return NetworkConfig(actor_hidden=tuple(self.actor_hidden), critic_hidden=tuple(self.critic_hidden),
-                             init_log_std=self.init_log_std)
+                             init_log_std=self.init_log_std, latent_dim=self.latent_dim,
+                             encoder_hidden=tuple(self.encoder_hidden))
 
 
 @struct.dataclass
@@ -54,7 +58,8 @@ class Transition:
     """One rollout, every field [T, B, ...].
 
     obs: [T, B, obs_dim] raw actor observation at s_t.
-    priv: [T, B, priv_dim] privileged critic input at s_t (priv_dim may be 0).
+    priv: [T, B, priv_dim] privileged critic input at s_t (priv_dim may be 0); for a protagonist with a factor
+      encoder, the side input (e_t, s_{t−1}, a^p_{t−1}) that μ needs besides obs (rl/rma.py).
     raw_action: [T, B, act_dim] pre-tanh sample (see `networks.sample_action`).
     log_prob: [T, B] behaviour log-prob of the squashed action.
     value: [T, B] V(s_t) (scaled units).
@@ -146,7 +151,8 @@ def ppo_loss(params: ACParams, batch: Batch, cfg: PPOConfig) -> tuple[jax.Array,
     if cfg.normalize_advantages:
         adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
 
-    new_log_prob = networks.log_prob(params, batch.obs, batch.raw_action)
+    z = rma.latent_or_none(params, batch.obs, batch.priv)  # REFORMA: μ is trained through the policy loss
+    new_log_prob = networks.log_prob(params, batch.obs, batch.raw_action, z)
     log_ratio = new_log_prob - batch.log_prob
     ratio = jnp.exp(log_ratio)
     surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps) * adv)
@@ -176,15 +182,22 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 def _trainable(params: ACParams) -> dict:
     # Only the networks get gradients; the normalizer is updated by its own running statistics (and
-    # holds integer counts that jax.grad would reject).
-    return {"actor": params.actor, "critic": params.critic}
+    # holds integer counts that jax.grad would reject). The factor encoder (None unless REFORMA) is trained too.
+    return {"actor": params.actor, "critic": params.critic, "encoder": params.encoder}
 
 
 def init_train_state(key: jax.Array, obs_dim: int, priv_dim: int, act_dim: int, cfg: PPOConfig) -> TrainState:
     """Fresh learner; vmappable over `key` to build a herd."""
-    params = networks.init_params(key, obs_dim, priv_dim, act_dim, cfg.network)
+    k_net, k_enc = jax.random.split(key)
+    params = networks.init_params(k_net if cfg.latent_dim else key, obs_dim, priv_dim, act_dim, cfg.network)
+    if cfg.latent_dim:
+        params = params.replace(encoder=rma.init_encoder(k_enc, cfg.network))
     opt_state = make_optimizer(cfg).init(_trainable(params))
     return TrainState(params=params, opt_state=opt_state, step=jnp.zeros((), jnp.int32))
+
+
+# One compiled init per shape (eager flax init dispatches hundreds of tiny ops; the jitted one is ~3x faster on CPU).
+init_train_state_jit = jax.jit(init_train_state, static_argnums=(1, 2, 3, 4))
 
 
 def update(train_state: TrainState, transitions: Transition, key: jax.Array,

@@ -7,13 +7,13 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from reforma_jax.rl import networks
+from reforma_jax.rl import networks, rma
 from reforma_jax.rl.networks import ACParams
 from reforma_jax.rl.ppo import Transition
-from reforma_jax.tasks import STATE_DIM, Disturbance, Env, EnvState
+from reforma_jax.tasks import STATE_DIM, Disturbance, Env, EnvState, history
 
 
-def _adv_act(adv: ACParams, obs: jax.Array, key: jax.Array):
+def adversary_act(adv: ACParams, obs: jax.Array, key: jax.Array):
     """Stacked adversaries [k] act on their groups: obs [B, ...] is split into k contiguous groups of B/k."""
     k = jax.tree.leaves(adv)[0].shape[0]
     grouped = obs.reshape((k, -1) + obs.shape[1:])
@@ -27,41 +27,69 @@ def _adv_value(adv: ACParams, obs: jax.Array, priv: jax.Array) -> jax.Array:
     return jax.vmap(networks.value)(adv, g(obs), g(priv))
 
 
-def collect(env: Env, params: ACParams, states: EnvState, key: jax.Array, unroll: int,
-            adv: ACParams | None = None, *, deterministic_protagonist: bool = False,
-            alpha: jax.Array | None = None) -> tuple[EnvState, Transition, Transition | None, dict[str, jax.Array]]:
-    """`unroll` steps of the batched envs `states` [B] under the stochastic protagonist policy.
+# A deterministic protagonist: batched env state [N] → action [N, 4]. It picks what it may see: a deployed
+# `policy.Policy` reads only obs and the history window; `training_act` (phase-1 REFORMA) also reads e_t.
+Act = Callable[[EnvState], jax.Array]
+
+
+def obs_window(s: EnvState) -> jax.Array | None:
+    """The batch's history windows [B, H, 24] for ρ (tasks/history.py), None when the env keeps no history."""
+    return jax.vmap(history.window)(s.history, s.t) if s.history.shape[-2] else None
+
+
+def side(params: ACParams, priv: jax.Array, prev_state: jax.Array, last_ap: jax.Array) -> jax.Array:
+    """What the protagonist's critic (and factor encoder) sees besides obs: e_t, plus (s_{t−1}, a^p_{t−1}) for
+    REFORMA's μ (rl/rma.py)."""
+    return priv if params.encoder is None else rma.side_input(priv, prev_state, last_ap)
+
+
+def training_act(params: ACParams) -> Act:
+    """The protagonist as trained, deterministic: π(obs) or, in REFORMA's phase 1, π(obs, μ(e_t, …))."""
+
+    def act(s: EnvState) -> jax.Array:
+        z = rma.latent_or_none(params, s.obs, side(params, s.priv, s.prev_state, s.last_ap))
+        return networks.deterministic_action(params, s.obs, z)
+
+    return act
+
+
+def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array, unroll: int,
+            adv: ACParams | None = None, *, frozen_act: Act | None = None,
+            alpha: jax.Array | None = None
+            ) -> tuple[EnvState, Transition | None, Transition | None, dict[str, jax.Array]]:
+    """`unroll` steps of the batched envs `states` [B] under the stochastic protagonist policy `params`.
 
     adv: optional stacked adversaries [k] (B divisible by k); adversary j attacks envs j·B/k … (j+1)·B/k − 1
     through NR-MDP mixing with each episode's α (paper eq. 2). Adversaries see s_t only and get −r (zero-sum).
+    frozen_act: instead of `params`, a frozen deterministic protagonist as deployed (a policy under attack);
+    it yields no protagonist transitions. alpha: override every episode's α (default: the α drawn at reset).
 
     Returns the new states, the protagonist's [T, B] `Transition` (next_value from the pre-reset observation,
-    so time limits are bootstrapped), the adversaries' [k, T, B/k] `Transition` (None without adversaries) and
-    per-step episode statistics [T, B] (done, terminated, normalized return at done).
-    deterministic_protagonist: the protagonist acts as deployed, tanh(mean) (a frozen policy under attack).
-    alpha: override every episode's α (default: the α each episode drew at reset).
+    so time limits are bootstrapped; None with `frozen_act`), the adversaries' [k, T, B/k] `Transition` (None
+    without adversaries) and per-step episode statistics [T, B] (done, terminated, normalized return at done).
     """
     step = jax.vmap(lambda s, a, aa: env.step(s, a, aa, alpha), in_axes=(0, 0, None if adv is None else 0))
 
     def body(s: EnvState, key: jax.Array):
         k_p, k_a = jax.random.split(key)
-        if deterministic_protagonist:  # frozen (deployed) policy: no critic needed, none may be loaded
-            action = networks.deterministic_action(params, s.obs)
-            raw, logp = action, jnp.zeros(action.shape[:-1])
-            value_fn = lambda p, o, e: jnp.zeros(o.shape[:-1])  # noqa: E731
+        if frozen_act is not None:
+            action, tr = frozen_act(s), None
         else:
-            action, raw, logp = networks.sample_action(params, s.obs, k_p)
-            value_fn = networks.value
-        value = value_fn(params, s.obs, s.priv)
+            side_t = side(params, s.priv, s.prev_state, s.last_ap)
+            action, raw, logp = networks.sample_action(params, s.obs, k_p, rma.latent_or_none(params, s.obs, side_t))
         if adv is None:
             s2 = step(s, action, None)
         else:
             adv_obs = s.obs[:, :STATE_DIM]
-            a_adv, raw_a, logp_a = _adv_act(adv, adv_obs, k_a)
+            a_adv, raw_a, logp_a = adversary_act(adv, adv_obs, k_a)
             s2 = step(s, action, a_adv)
-        next_value = value_fn(params, s2.final_obs, s2.final_priv)
-        tr = Transition(obs=s.obs, priv=s.priv, raw_action=raw, log_prob=logp, value=value, reward=s2.reward,
-                        next_value=next_value, terminated=s2.terminated, done=s2.done)
+        if frozen_act is None:
+            # s_{t+1}'s side input before any auto-reset: its previous state is s_t and a^p_t is `action`
+            side_next = side(params, s2.final_priv, s.obs[:, :STATE_DIM], action)
+            tr = Transition(obs=s.obs, priv=side_t, raw_action=raw, log_prob=logp,
+                            value=networks.value(params, s.obs, side_t), reward=s2.reward,
+                            next_value=networks.value(params, s2.final_obs, side_next), terminated=s2.terminated,
+                            done=s2.done)
         tr_adv = None
         if adv is not None:
             k = logp_a.shape[0]
@@ -79,11 +107,10 @@ def collect(env: Env, params: ACParams, states: EnvState, key: jax.Array, unroll
     return states, transitions, tr_adv, stats
 
 
-def episode_returns(env: Env, act: Callable[[jax.Array], jax.Array], keys: jax.Array,
-                    disturbance: Disturbance | None = None,
+def episode_returns(env: Env, act: Act, keys: jax.Array, disturbance: Disturbance | None = None,
                     adversary: Callable[[jax.Array], jax.Array] | None = None,
                     alpha: jax.Array | None = None) -> jax.Array:
-    """Normalized returns [N] of one full episode per key under a deterministic `act(obs [N, obs]) → [N, 4]`.
+    """Normalized returns [N] of one full episode per key under a deterministic protagonist `act` (see `Act`).
 
     The episodes are a pure function of `keys` (drones, starts and disturbance noise), so passing the same keys
     evaluates every policy on the same episodes (common random numbers). Rewards after the first termination
@@ -98,7 +125,7 @@ def episode_returns(env: Env, act: Callable[[jax.Array], jax.Array], keys: jax.A
     def body(carry, _):
         s, alive, total = carry
         a_adv = None if adversary is None else adversary(s.obs[:, :STATE_DIM])
-        s = step(s, act(s.obs), a_adv)
+        s = step(s, act(s), a_adv)
         total = total + jnp.where(alive, s.reward, 0.0)
         return (s, alive & ~s.done, total), None
 

@@ -20,6 +20,7 @@ from reforma_jax.sim import params as P
 from reforma_jax.sim import quadrotor as Q
 from reforma_jax.tasks import disturbances as D
 from reforma_jax.tasks import gate as G
+from reforma_jax.tasks import history as Hist
 from reforma_jax.tasks.hover import REWARDS
 
 STATE_DIM = 16  # pos 3, quat 4 (w x y z), rpy 3, vel 3 (world), ang vel 3 (world): paper §IV-A
@@ -47,6 +48,7 @@ class TaskConfig:
     z_max: float = 2.0
     z_min: float = 0.02  # ground
     tilt_limit: float = 1.0  # |roll|, |pitch| > 1 rad fails
+    history_len: int = 0  # REFORMA: steps in the env's ring buffer for ρ (tasks/history.py); 0 = none
 
     def __post_init__(self):
         if self.reward not in REWARDS:
@@ -58,6 +60,8 @@ class TaskConfig:
             raise ValueError(f"alpha_range must satisfy 0 <= min <= max <= 1, got {self.alpha_range}")
         if not self.alpha_norm > 0:
             raise ValueError(f"alpha_norm must be > 0, got {self.alpha_norm}")
+        if not (isinstance(self.history_len, int) and self.history_len >= 0):
+            raise ValueError(f"history_len must be an integer >= 0, got {self.history_len!r}")
         if not self.start_halfwidth >= 0:
             raise ValueError(f"start_halfwidth must be >= 0, got {self.start_halfwidth}")
 
@@ -87,6 +91,7 @@ class EnvState:
     final_obs: jax.Array  # obs before the auto-reset (= obs when not done)
     final_priv: jax.Array
     metrics: dict[str, jax.Array]  # episode_return (running), last_return (normalized, of the last finished)
+    history: jax.Array  # [history_len, 24] ring buffer of (s_j, ā_{j−1}, a^p_{j−1}) for REFORMA's ρ
 
     @property
     def done(self) -> jax.Array:
@@ -130,6 +135,8 @@ class Env:
             t=jnp.int32(0), obs=obs, priv=priv, prev_state=s, last_ap=zero4, last_action=zero4,
             rpm=jnp.zeros(4, jnp.float32), reward=f0, terminated=jnp.bool_(False), truncated=jnp.bool_(False),
             final_obs=obs, final_priv=priv, metrics={"episode_return": f0, "last_return": f0},
+            history=Hist.write(jnp.zeros((cfg.history_len, Hist.HIST_DIM), jnp.float32), jnp.int32(0),
+                               Hist.entry(obs, zero4)),
         )
 
     # --- step -------------------------------------------------------------------------------------------
@@ -181,5 +188,9 @@ class Env:
             reward=reward, terminated=failed, truncated=truncated, final_obs=obs, final_priv=state.priv,
             metrics={"episode_return": jnp.float32(0.0), "last_return": stepped.metrics["last_return"]},
         )
-        return jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
+        # The history is left out of the select (it would copy the whole buffer every step): the new entry goes
+        # to index t mod H of the old buffer, and after a reset (t = 0) `history.window` masks the stale rest.
+        out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh.replace(history=None),
+                           stepped.replace(history=None))
+        return out.replace(history=Hist.write(state.history, out.t, Hist.entry(out.obs, out.last_ap)))
 

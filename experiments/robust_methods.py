@@ -1,0 +1,163 @@
+"""Train every method on one task (seeds vmapped) and measure what issues 4 and 5 ask for, in one GPU session.
+
+For each method: normalized return (deterministic, no disturbance) per seed; the return under a fresh learned
+adversary at α_train (rl/attack.py: the strongest of --adv-seeds adversaries, each trained for --adv-iters PPO
+iterations × --adv-envs envs × 32 steps against the frozen deployed policy); wall, train and compile time and
+training env steps/s. For REFORMA / REFORMA-n also: the phase-2 MSE(z, ẑ) on held-out episodes and how well ẑ
+tracks α (Spearman correlation between α and a linear read-out of the episode-mean ẑ, fitted on half the episodes
+and tested on the other half).
+
+    PYTHONUNBUFFERED=1 python experiments/robust_methods.py --task hover --seeds 5 --out $OUT/hover
+
+Writes `<out>/robust_<task>.json` (every number, config, versions), learning curves, and prints a table last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import stats
+
+from reforma_jax import checkpoint, tasks, train
+from reforma_jax.config import ALPHA_TRAIN, build_config
+from reforma_jax.policy import load_policy
+from reforma_jax.rl import attack, ppo
+from reforma_jax.runlog import versions
+from reforma_jax.treeutil import index, stack
+
+
+def learned_attack(task_cfg, run_dir: Path, seeds: int, alpha: float, args) -> np.ndarray:
+    """[seeds, adv_seeds] mean return of each trained seed's deployed policy against each fresh adversary."""
+    policies = stack([load_policy(run_dir / f"policy_seed{i}")[0] for i in range(seeds)])
+    env = tasks.Env(dataclasses.replace(task_cfg, history_len=policies.history_len))
+    cfg = ppo.PPOConfig(num_minibatches=4)
+    eval_keys = jax.random.split(jax.random.PRNGKey(2027), args.episodes)  # the same episodes for every method
+    strongest = attack.make_strongest_attack(env, cfg, args.adv_envs, 32, args.adv_iters, eval_keys)
+    fresh = stack([attack.fresh_adversaries(jax.random.PRNGKey(100 + i), args.adv_seeds, cfg) for i in range(seeds)])
+    keys = jax.random.split(jax.random.PRNGKey(7), seeds * args.adv_seeds).reshape(seeds, args.adv_seeds, -1)
+    out = jax.jit(jax.vmap(strongest, in_axes=(0, 0, 0, None)))(policies, fresh, keys, jnp.float32(alpha))
+    return np.asarray(out)
+
+
+def latent_diagnostics(cfg, run_dir: Path, episodes: int = 256, warmup: int = 100) -> dict:
+    """Phase-2 MSE on held-out episodes and the Spearman correlation of α with a linear read-out of ẑ, per seed."""
+    k = train.seed_keys_for(cfg)
+    template = jax.eval_shape(lambda: train.make_adapt(cfg).init_seeds(train.make_train(cfg).init_seeds(k), k))
+    carry, _, _ = checkpoint.restore(run_dir / "checkpoints_phase2", template)
+    keys = jax.random.split(jax.random.PRNGKey(4242), episodes)  # held out: not the training episodes
+    trace = jax.jit(functools.partial(train.trace_latents, cfg))
+    rows = []
+    for i in range(cfg.seeds):
+        out = jax.device_get(trace(index(carry, i), keys))
+        alive = out["alive"]
+        se = np.sum((out["z"] - out["z_hat"]) ** 2, axis=-1)
+        mse = float(se[alive].mean())
+        late = alive & (np.arange(alive.shape[0])[:, None] >= warmup)
+        ok = late.sum(0) >= 20  # episodes that lived past the warm-up
+        zbar = (out["z_hat"] * late[..., None]).sum(0)[ok] / late.sum(0)[ok][:, None]
+        a = out["alpha"][0][ok]
+        n = len(a) // 2
+        if n < 10:
+            rows.append({"mse": mse, "spearman": float("nan"), "episodes_used": int(ok.sum())})
+            continue
+        X = np.c_[zbar, np.ones(len(a))]
+        w, *_ = np.linalg.lstsq(X[:n], a[:n], rcond=None)
+        rho_s = stats.spearmanr(X[n:] @ w, a[n:]).statistic
+        rows.append({"mse": mse, "spearman": float(rho_s), "episodes_used": int(ok.sum())})
+    return {"per_seed": rows, "mse_mean": float(np.mean([r["mse"] for r in rows])),
+            "spearman_mean": float(np.nanmean([r["spearman"] for r in rows])), "episodes": episodes,
+            "warmup_steps": warmup}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--task", default="hover")
+    ap.add_argument("--methods", default="ppo,rarl,rolah,reforma,reforma-n")
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--steps", type=float, default=3e7)
+    ap.add_argument("--adapt-steps", type=float, default=1e7)
+    ap.add_argument("--controller", default="parity")
+    ap.add_argument("--preset", default="gpu")
+    ap.add_argument("--adv-seeds", type=int, default=3)
+    ap.add_argument("--adv-iters", type=int, default=60)
+    ap.add_argument("--adv-envs", type=int, default=2048)
+    ap.add_argument("--episodes", type=int, default=512)
+    ap.add_argument("--budget-s", type=float, default=1e9, help="skip the remaining methods past this wall time")
+    ap.add_argument("--out", default=os.environ.get("OUT", "robust_out"))
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    res = {"versions": versions(), "args": vars(args), "alpha_train": ALPHA_TRAIN, "runs": {}}
+    task_cfg = tasks.task_config(args.task, controller=args.controller)
+    for method in args.methods.split(","):
+        if time.perf_counter() - t0 > args.budget_s:
+            print(f"skipping {method}: past --budget-s", flush=True)
+            continue
+        over = {"task": args.task, "method": method, "seeds": args.seeds, "total_steps": int(args.steps),
+                "controller": args.controller}
+        if method.startswith("reforma"):
+            over["adapt_steps"] = int(args.adapt_steps)
+        cfg = build_config(args.preset, over)
+        d = Path("/tmp/robust") / f"{args.task}_{method}"
+        shutil.rmtree(d, ignore_errors=True)
+        try:
+            s = train.run(cfg, d, progress=False)
+            for png in d.glob("learning_curve*.png"):
+                shutil.copy(png, out / f"{args.task}_{method}_{png.name}")
+            t1 = time.perf_counter()
+            att = learned_attack(task_cfg, d, cfg.seeds, ALPHA_TRAIN, args)
+            s["learned_alpha_train"] = {"per_seed_per_adv": att.round(4).tolist(),
+                                        "strongest_per_seed": att.min(1).tolist(),
+                                        "mean": float(att.min(1).mean()), "std": float(att.min(1).std()),
+                                        "seconds": time.perf_counter() - t1}
+            if cfg.is_reforma:
+                s["latent"] = latent_diagnostics(cfg, d)
+            s["config"] = cfg.to_dict()
+            res["runs"][method] = s
+            lat = s.get("latent", {})
+            print(f"{args.task}/{method}: {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} "
+                  f"undisturbed, {s['learned_alpha_train']['mean']:.3f} learned α={ALPHA_TRAIN}; wall "
+                  f"{s['wall_s']:.0f} s, train {s['train_s']:.0f} s; {lat}", flush=True)
+        except Exception as e:  # keep the other rows of a device session
+            import traceback
+
+            traceback.print_exc()
+            print(f"{args.task}/{method} failed: {e}", flush=True)
+        res["wall_s"] = time.perf_counter() - t0
+        (out / f"robust_{args.task}.json").write_text(json.dumps(res, indent=2))
+    table(res, args)
+
+
+def table(res: dict, args) -> None:
+    print(f"\ndevice {jax.devices()[0].device_kind}; task {args.task} ({args.controller}); α_train = {ALPHA_TRAIN}; "
+          f"{args.seeds} seeds; {int(args.steps):,} env steps/seed (REFORMA + {int(args.adapt_steps):,} in phase 2)")
+    print("| method | no disturbance | learned α_train (strongest) | wall s | train s | compile s | env steps/s | "
+          "phase-2 MSE | Spearman(α, ẑ read-out) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for m, s in res["runs"].items():
+        lat = s.get("latent")
+        extra = f"{lat['mse_mean']:.4f} | {lat['spearman_mean']:.2f}" if lat else "– | –"
+        la = s["learned_alpha_train"]
+        print(f"| {m} | {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} | {la['mean']:.3f} ± "
+              f"{la['std']:.3f} | {s['wall_s']:.0f} | {s['train_s']:.0f} | {s['compile_s']:.0f} | "
+              f"{s['env_steps_per_s']:.3g} | {extra} |")
+    r = res["runs"]
+    for a, b in (("rolah", "ppo"), ("reforma", "rolah"), ("rarl", "ppo")):
+        if a in r and b in r:
+            print(f"{a} / {b}: wall {r[a]['wall_s'] / r[b]['wall_s']:.2f}x, "
+                  f"train {r[a]['train_s'] / r[b]['train_s']:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,93 @@
+"""Run bookkeeping shared by both training phases: versions, Ctrl-C handling, progress bar, TensorBoard, curves."""
+
+from __future__ import annotations
+
+import platform
+import signal
+import sys
+import warnings
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+
+def versions() -> dict[str, Any]:
+    out: dict[str, Any] = {"python": platform.python_version()}
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    out["backend"] = jax.default_backend()
+    out["devices"] = [d.device_kind for d in jax.devices()]
+    return out
+
+
+class Interrupt:
+    """First Ctrl-C: finish the running chunk, checkpoint, exit. Second: abort at once."""
+
+    def __init__(self):
+        self.requested = False
+
+    def __enter__(self):
+        self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            signal.signal(signal.SIGINT, self._old)
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nCtrl-C: finishing the current chunk, then saving a checkpoint (Ctrl-C again to abort).",
+              file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self._old)
+
+
+def progress(enabled: bool, total: int, initial: int, desc: str = "env steps/seed"):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="step", unit_scale=True, disable=not enabled,
+                dynamic_ncols=True, desc=desc)
+
+
+def tb_writer(run_dir: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        raise SystemExit("--tensorboard needs tensorboardX: pip install 'reforma_jax[tensorboard]'") from None
+    return SummaryWriter(str(run_dir / "tb"))
+
+
+def plot(path: Path, rows: list[dict], evals: list[dict], title: str, ylabel: str = "normalized return") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if rows:
+        x = np.array([r["env_steps"] for r in rows])
+        y = np.array([r["return_per_seed"] for r in rows], dtype=float)
+        for s in range(y.shape[1]):
+            ax.plot(x, y[:, s], lw=0.6, alpha=0.4, color="C0")
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # iterations in which no episode ended
+            mean = np.nanmean(y, axis=1)
+        ax.plot(x, mean, color="C0", label="training episodes (stochastic)")
+    if evals:
+        ax.plot([e["env_steps"] for e in evals], [np.mean(e["return_per_seed"]) for e in evals], "o-", color="C1",
+                label="evaluation (deterministic)")
+    ax.set_xlabel("env steps per seed")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,169 @@
+"""REFORMA (rl/rma.py, tasks/history.py, train phase 2): shapes, the history ring buffer, ρ's fit, REFORMA-n's
+blindness to ā, the deployment policy's inputs, and a tiny two-phase run with resume from either phase."""
+
+import inspect
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from reforma_jax import checkpoint, tasks, train
+from reforma_jax.config import build_config
+from reforma_jax.policy import Policy, act, act_fn, load_policy
+from reforma_jax.rl import networks, ppo, rma, rollout
+from reforma_jax.tasks import history
+
+NET = ppo.PPOConfig(actor_hidden=(16, 16), critic_hidden=(16, 16), latent_dim=8, encoder_hidden=(32, 16))
+
+
+def _prot(key=0):
+    return ppo.init_train_state(jax.random.PRNGKey(key), tasks.OBS_DIM, rma.SIDE_DIM, tasks.ACT_DIM, NET).params
+
+
+def test_shapes():
+    prot = _prot()
+    assert prot.encoder is not None and prot.actor["params"]["mlp"]["Dense_0"]["kernel"].shape == (28, 16)
+    obs, side = jnp.ones((5, tasks.OBS_DIM)), jnp.ones((5, rma.SIDE_DIM))
+    z = rma.factor_latent(prot, obs, side)
+    assert z.shape == (5, 8) and np.all(np.abs(np.asarray(z)) < 1)
+    a, raw, lp = networks.sample_action(prot, obs, jax.random.PRNGKey(1), z)
+    assert a.shape == (5, 4) and lp.shape == (5,)
+    with pytest.raises(ValueError, match="takes a latent z"):
+        networks.deterministic_action(prot, obs)
+    for H in (rma.MIN_HISTORY, 300):
+        st = rma.init_adapt(jax.random.PRNGKey(2), H, 8, "reforma", 1e-3)
+        w = jnp.ones((3, H, history.HIST_DIM))
+        assert rma.adapted_latent(prot, st.rho, w, "reforma").shape == (3, 8)
+    with pytest.raises(ValueError, match="history_len must be >= 40"):
+        rma.init_adapt(jax.random.PRNGKey(2), 39, 8, "reforma", 1e-3)
+    assert history.bytes_per_env(300) == 300 * 24 * 4  # 28.8 kB per env
+
+
+def test_ring_buffer_order_padding_and_reset():
+    H = 6
+    buf = jnp.zeros((H, 2))
+    entries = [jnp.array([i + 1.0, -(i + 1.0)]) for i in range(9)]
+    for t in range(3):
+        buf = history.write(buf, jnp.int32(t), entries[t])
+    w = np.asarray(history.window(buf, jnp.int32(2)))
+    np.testing.assert_array_equal(w[:3], 0.0)  # zero padding before the episode start
+    np.testing.assert_array_equal(w[3:, 0], [1, 2, 3])  # oldest first, newest last
+    for t in range(3, 9):  # wraps around: the last H entries remain, in order
+        buf = history.write(buf, jnp.int32(t), entries[t])
+    np.testing.assert_array_equal(np.asarray(history.window(buf, jnp.int32(8)))[:, 0], [4, 5, 6, 7, 8, 9])
+    # a reset writes at index 0 with t = 0: only that entry is visible, the stale rest is masked
+    buf = history.write(buf, jnp.int32(0), jnp.array([42.0, 0.0]))
+    w = np.asarray(history.window(buf, jnp.int32(0)))
+    np.testing.assert_array_equal(w[:-1], 0.0)
+    np.testing.assert_array_equal(w[-1], [42.0, 0.0])
+
+
+def test_env_history_matches_observations_and_resets():
+    """The env writes h_t = (s_t, ā_{t−1}, a^p_{t−1}) every step and forgets the old episode after an auto-reset."""
+    env = tasks.make("hover", history_len=40, episode_s=0.5)  # 24 steps per episode
+    T = env.cfg.max_steps
+
+    def run(key):
+        s0 = jax.vmap(env.reset)(jax.random.split(key, 2))
+
+        def body(s, i):
+            a = jnp.stack([jnp.sin(0.3 * i), jnp.cos(0.2 * i), 0.1, 0.8]) * jnp.ones((2, 1))
+            s = jax.vmap(env.step)(s, a)
+            return s, (history.entry(s.obs, s.last_ap), s.done, rollout.obs_window(s))
+
+        return jax.lax.scan(body, s0, jnp.arange(T + 3, dtype=jnp.float32))
+
+    s, (entries, done, windows) = jax.jit(run)(jax.random.PRNGKey(0))
+    entries, windows = np.asarray(entries), np.asarray(windows)
+    t = T - 2  # step index (0-based) before the reset: window ends with the entries of steps ..t
+    np.testing.assert_allclose(windows[t, 0, -5:], entries[t - 4:t + 1, 0], atol=0)
+    assert np.asarray(done)[T - 1].all()  # time limit at step T
+    w_after = windows[T - 1, 0]  # right after the auto-reset: only the fresh episode's first entry
+    assert np.count_nonzero(np.any(w_after != 0, axis=-1)) == 1
+    np.testing.assert_array_equal(w_after[-1, 20:], 0.0)  # a reset entry has zero previous actions
+    np.testing.assert_allclose(windows[T + 2, 0, -3:], entries[T:T + 3, 0])
+
+
+def _synthetic(key, n, H=40):
+    k1, k2 = jax.random.split(key)
+    w = jax.random.normal(k1, (n, H, history.HIST_DIM))
+    proj = jax.random.normal(jax.random.PRNGKey(99), (history.HIST_DIM, 8)) * 0.5
+    return w, jnp.tanh(jnp.mean(w[:, -10:], axis=1) @ proj)  # z: a function of the recent history
+
+
+def test_rho_fits_z_on_synthetic_history():
+    prot = _prot()
+    st = rma.init_adapt(jax.random.PRNGKey(3), 40, 8, "reforma", 3e-3)
+    w_test, z_test = _synthetic(jax.random.PRNGKey(123), 256)
+    loss0 = float(rma.adapt_loss(st.rho, prot, w_test, z_test, "reforma")[0])
+
+    @jax.jit
+    def fit(st):
+        def body(st, key):
+            w, z = _synthetic(key, 128)
+            st, loss, _ = rma.adapt_step(st, prot, w, z, "reforma", 3e-3)
+            return st, loss
+
+        return jax.lax.scan(body, st, jax.random.split(jax.random.PRNGKey(4), 300))
+
+    st, _ = fit(st)
+    loss1 = float(rma.adapt_loss(st.rho, prot, w_test, z_test, "reforma")[0])
+    print(f"\nheld-out MSE {loss0:.3f} → {loss1:.3f}")
+    assert loss1 < 0.3 * loss0
+
+
+def test_reforma_n_ignores_attacked_actions():
+    prot = _prot()
+    w, _ = _synthetic(jax.random.PRNGKey(5), 4)
+    w2 = w.at[..., 16:20].set(jax.random.normal(jax.random.PRNGKey(6), w[..., 16:20].shape))  # another ā
+    for variant, same in (("reforma-n", True), ("reforma", False)):
+        rho = rma.init_adapt(jax.random.PRNGKey(7), 40, 8, variant, 1e-3).rho
+        z1, z2 = (np.asarray(rma.adapted_latent(prot, rho, x, variant)) for x in (w, w2))
+        assert np.array_equal(z1, z2) == same, variant
+
+
+def test_deployment_policy_sees_no_privileged_input():
+    assert list(inspect.signature(act).parameters) == ["policy", "obs", "window"]
+    prot = _prot()
+    rho = rma.init_adapt(jax.random.PRNGKey(8), 40, 8, "reforma", 1e-3).rho
+    policy = Policy(prot.replace(encoder=None, critic=None), rho, "reforma", 40)  # μ and the critic are gone
+    env = tasks.make("hover", history_len=40)
+    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(9), 3))
+    a = act_fn(policy)(s)
+    garbage = s.replace(priv=jnp.full_like(s.priv, 123.0), params=jax.tree.map(lambda x: x * 7.0, s.params))
+    np.testing.assert_array_equal(np.asarray(act_fn(policy)(garbage)), np.asarray(a))  # e_t changes nothing
+    with pytest.raises(ValueError, match="history of 40 steps"):
+        act(policy, s.obs, None)
+
+
+def _rf(**over):
+    return build_config("tiny", {"method": "reforma", "herd_size": 2, "worst_k": 1, "num_envs": 16,
+                                 "total_steps": 16 * 8 * 2 * 2, "adapt_steps": 16 * 8 * 2 * 3,
+                                 "task.episode_s": 1.0, **over})
+
+
+def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
+    cfg = _rf()
+    d = tmp_path / "rf"
+    # max_chunks counts per phase: phase 1 (2 chunks) completes, phase 2 (3 chunks) stops after 2: no policy yet
+    assert cfg.num_chunks == 2 and cfg.adapt_iters == 3 * cfg.iters_per_chunk
+    s = train.run(cfg, d, progress=False, max_chunks=2)
+    assert s["interrupted"] and not s["phase1"]["interrupted"]
+    assert s["phase2"]["env_steps_per_seed"] == 2 * cfg.steps_per_iter * cfg.iters_per_chunk
+    assert checkpoint.latest_step(d / "checkpoints_phase2") == 2 * cfg.iters_per_chunk
+    s = train.run(cfg, d, progress=False, resume=True)  # continues phase 2 to the end (phase 1 resume: test_train)
+    assert not s["interrupted"] and s["deployed"] and "phase1" not in s
+    rows = [json.loads(r) for r in (d / "metrics_phase2.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == list(range(1, cfg.adapt_iters + 1))
+    mse = [r["mse"] for r in rows]
+    print(f"\nphase-2 MSE per iteration: {np.round(mse, 4).tolist()}")
+    assert np.mean(mse[-2:]) < np.mean(mse[:2])
+    policy, meta = load_policy(d / "policy_seed0")
+    assert meta["variant"] == "reforma" and policy.history_len == 40 and policy.rho is not None
+    # the export reproduces the run's final (deployed) evaluation
+    env = train.make_adapt(cfg).env
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
+    ret = jax.jit(lambda k: rollout.episode_returns(env, act_fn(policy), k))(keys)
+    assert float(jnp.mean(ret)) == pytest.approx(s["normalized_return_per_seed"][0], abs=1e-5)

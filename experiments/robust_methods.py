@@ -30,14 +30,15 @@ from scipy import stats
 
 from reforma_jax import checkpoint, tasks, train
 from reforma_jax.config import ALPHA_TRAIN, build_config
-from reforma_jax.policy import load_policy
-from reforma_jax.rl import attack, ppo
+from reforma_jax.policy import act_fn, load_policy
+from reforma_jax.rl import attack, ppo, rollout
 from reforma_jax.runlog import versions
 from reforma_jax.treeutil import index, stack
 
 
-def learned_attack(task_cfg, run_dir: Path, seeds: int, alpha: float, args) -> np.ndarray:
-    """[seeds, adv_seeds] mean return of each trained seed's deployed policy against each fresh adversary."""
+def learned_attack(task_cfg, run_dir: Path, seeds: int, alpha: float, args) -> tuple[np.ndarray, np.ndarray]:
+    """[seeds, adv_seeds] mean return of each trained seed's deployed policy against each fresh adversary, and
+    [seeds] its undisturbed return on the same evaluation episodes (a paired comparison)."""
     policies = stack([load_policy(run_dir / f"policy_seed{i}")[0] for i in range(seeds)])
     env = tasks.Env(dataclasses.replace(task_cfg, history_len=policies.history_len))
     cfg = ppo.PPOConfig(num_minibatches=4)
@@ -46,7 +47,8 @@ def learned_attack(task_cfg, run_dir: Path, seeds: int, alpha: float, args) -> n
     fresh = stack([attack.fresh_adversaries(jax.random.PRNGKey(100 + i), args.adv_seeds, cfg) for i in range(seeds)])
     keys = jax.random.split(jax.random.PRNGKey(7), seeds * args.adv_seeds).reshape(seeds, args.adv_seeds, -1)
     out = jax.jit(jax.vmap(strongest, in_axes=(0, 0, 0, None)))(policies, fresh, keys, jnp.float32(alpha))
-    return np.asarray(out)
+    clean = jax.jit(jax.vmap(lambda p: jnp.mean(rollout.episode_returns(env, act_fn(p), eval_keys))))(policies)
+    return np.asarray(out), np.asarray(clean)
 
 
 def latent_diagnostics(cfg, run_dir: Path, episodes: int = 256, warmup: int = 100) -> dict:
@@ -116,7 +118,9 @@ def main() -> None:
             for png in d.glob("learning_curve*.png"):
                 shutil.copy(png, out / f"{args.task}_{method}_{png.name}")
             t1 = time.perf_counter()
-            att = learned_attack(task_cfg, d, cfg.seeds, ALPHA_TRAIN, args)
+            att, clean = learned_attack(task_cfg, d, cfg.seeds, ALPHA_TRAIN, args)
+            s["undisturbed_same_episodes"] = {"per_seed": clean.tolist(), "mean": float(clean.mean()),
+                                              "std": float(clean.std())}
             s["learned_alpha_train"] = {"per_seed_per_adv": att.round(4).tolist(),
                                         "strongest_per_seed": att.min(1).tolist(),
                                         "mean": float(att.min(1).mean()), "std": float(att.min(1).std()),
@@ -142,14 +146,15 @@ def main() -> None:
 def table(res: dict, args) -> None:
     print(f"\ndevice {jax.devices()[0].device_kind}; task {args.task} ({args.controller}); α_train = {ALPHA_TRAIN}; "
           f"{args.seeds} seeds; {int(args.steps):,} env steps/seed (REFORMA + {int(args.adapt_steps):,} in phase 2)")
-    print("| method | no disturbance | learned α_train (strongest) | wall s | train s | compile s | env steps/s | "
-          "phase-2 MSE | Spearman(α, ẑ read-out) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| method | no disturbance | same episodes as the attack | learned α_train (strongest) | wall s | train s | "
+          "compile s | env steps/s | phase-2 MSE | Spearman(α, ẑ read-out) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for m, s in res["runs"].items():
         lat = s.get("latent")
         extra = f"{lat['mse_mean']:.4f} | {lat['spearman_mean']:.2f}" if lat else "– | –"
-        la = s["learned_alpha_train"]
-        print(f"| {m} | {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} | {la['mean']:.3f} ± "
+        la, cl = s["learned_alpha_train"], s["undisturbed_same_episodes"]
+        print(f"| {m} | {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} | {cl['mean']:.3f} ± "
+              f"{cl['std']:.3f} | {la['mean']:.3f} ± "
               f"{la['std']:.3f} | {s['wall_s']:.0f} | {s['train_s']:.0f} | {s['compile_s']:.0f} | "
               f"{s['env_steps_per_s']:.3g} | {extra} |")
     r = res["runs"]

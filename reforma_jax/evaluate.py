@@ -1,29 +1,81 @@
-"""Deterministic evaluation of trained runs: `python -m reforma_jax.evaluate RUN_DIR [RUN_DIR ...]`.
+"""The evaluation suite (paper §IV-B, Tables II–III; DESIGN §6 and §8): `python -m reforma_jax.evaluate RUN_DIR…`.
 
-Every policy is evaluated on the same randomized episodes (drones, starts and disturbance noise are a function
-of --seed only: common random numbers). This issue's scope: no disturbance by default, or one of the paper's
-noise/random conditions with --disturbance (the learned-adversary suite comes with the adversary herd).
+Every exported policy (one per training seed) is evaluated deterministically on the same randomized episodes —
+drones, starts and disturbance noise are a function of --seed only (common random numbers) — under:
+
+- no disturbance; noise X/Y/Z (a^p[i] + N(0, 0.5²)); random X/Y/Z (a^p[i] ~ U(−1, 1));
+- a learned adversary at α ∈ {0.5, 1, 1.5} × α_train, and the paper's literal α ∈ {0.005, 0.01, 0.015} as extra
+  rows: for every policy seed and α, --adv-seeds fresh adversaries are trained by the shared PPO core against the
+  frozen policy (--adv-iters PPO iterations × --adv-envs envs × 32 steps each), and the strongest counts.
+
+Output: per run and condition the mean normalized return per seed; per category (noise, random, learned) and
+overall the mean ± std across seeds; a markdown table in the paper's layout, a JSON file with every number and
+PNG bar charts.
+
+    python -m reforma_jax.evaluate runs/hover-ppo runs/hover-reforma --json eval.json --md eval.md --png eval.png
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
+import time
 from pathlib import Path
+from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from reforma_jax import checkpoint, tasks
-from reforma_jax.config import TrainConfig
-from reforma_jax.policy import act_fn, load_policy
-from reforma_jax.rl import rollout
+from reforma_jax.config import ALPHA_TRAIN, TrainConfig
+from reforma_jax.policy import Policy, act_fn, load_policy
+from reforma_jax.rl import attack, ppo, rollout
+from reforma_jax.treeutil import stack
+
+FIXED = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ")
+LEARNED_MULTIPLES = (0.5, 1.0, 1.5)  # × α_train (DESIGN §6)
+PAPER_ALPHAS = (0.005, 0.01, 0.015)  # the paper's literal values: extra rows
+CATEGORIES = {"noise": ("noiseX", "noiseY", "noiseZ"), "random": ("randomX", "randomY", "randomZ")}
+
+
+@dataclasses.dataclass(frozen=True)
+class AttackBudget:
+    """The learned adversary's fixed budget: `seeds` fresh adversaries per policy and α, each trained for
+    `iterations` PPO iterations of `envs` × `unroll` env steps; the strongest counts."""
+
+    seeds: int = 3
+    iterations: int = 60
+    envs: int = 2048
+    unroll: int = 32
+    minibatches: int = 4
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            if int(getattr(self, f.name)) < 1:
+                raise ValueError(f"attack budget: {f.name} must be >= 1, got {getattr(self, f.name)}")
+        if (self.envs * self.unroll) % self.minibatches:
+            raise ValueError(f"attack budget: envs x unroll = {self.envs * self.unroll} is not divisible by "
+                             f"minibatches = {self.minibatches}")
+
+    @property
+    def env_steps(self) -> int:
+        return self.iterations * self.envs * self.unroll
+
+
+def learned_conditions(alpha_train: float = ALPHA_TRAIN, literal: bool = True) -> list[tuple[str, float]]:
+    """[(name, α)]: 'learned0.5x' … at multiples of α_train, then 'learned@0.005' … (the paper's literal α)."""
+    out = [(f"learned{m:g}x", round(m * alpha_train, 6)) for m in LEARNED_MULTIPLES]
+    return out + ([(f"learned@{a:g}", a) for a in PAPER_ALPHAS] if literal else [])
 
 
 def policy_dirs(run_dir: Path) -> list[Path]:
     """The exported policies of a run (one per seed)."""
+    if not run_dir.is_dir():
+        raise checkpoint.CheckpointError(f"{run_dir} does not exist")
     if not (run_dir / "config.json").is_file():
         raise checkpoint.CheckpointError(f"{run_dir} is not a run directory (no config.json)")
     dirs = sorted(run_dir.glob("policy_seed*"), key=lambda p: int(p.name.removeprefix("policy_seed")))
@@ -32,58 +84,190 @@ def policy_dirs(run_dir: Path) -> list[Path]:
     return dirs
 
 
-def evaluate_run(run_dir: str | Path, *, episodes: int = 1024, seed: int = 12345, disturbance: str = "none",
-                 task: str | None = None) -> dict:
-    """Normalized returns per seed of the run in `run_dir` (mean over `episodes` deterministic episodes)."""
+def load_run(run_dir: str | Path) -> tuple[TrainConfig, Policy]:
+    """A run's config and its policies stacked over seeds."""
     run_dir = Path(run_dir)
     dirs = policy_dirs(run_dir)
     try:
         cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-    except (ValueError, TypeError, KeyError) as e:
+    except (ValueError, TypeError, KeyError, json.JSONDecodeError) as e:
         raise checkpoint.CheckpointError(f"{run_dir / 'config.json'} is not a valid run config: {e}") from None
-    policies = [load_policy(d)[0] for d in dirs]
-    task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
-    env = tasks.Env(dataclasses.replace(task_cfg, history_len=policies[0].history_len))
-    dist = tasks.Disturbance.parse(disturbance)
-    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    returns = jax.jit(lambda p, k: rollout.episode_returns(env, act_fn(p), k, dist))  # one compile, all seeds
-    per_seed = [float(np.mean(returns(p, keys))) for p in policies]
-    return {"run_dir": str(run_dir), "task": task_cfg.name, "method": cfg.method, "controller": cfg.controller,
-            "disturbance": disturbance, "episodes": episodes, "eval_seed": seed, "per_seed": per_seed,
-            "mean": float(np.mean(per_seed)), "std": float(np.std(per_seed))}
+    return cfg, stack([load_policy(d)[0] for d in dirs])
+
+
+@functools.lru_cache(maxsize=16)
+def _programs(task_cfg: tasks.TaskConfig, history_len: int, episodes: int, seed: int, budget: AttackBudget):
+    """The jitted, seed-vmapped evaluation programs of one task (memoized: every run of a table reuses them, and
+    the disturbance and α are data, so no condition recompiles)."""
+    env = tasks.Env(dataclasses.replace(task_cfg, alpha_range=(0.0, 0.0), alpha_norm=1.0, history_len=history_len))
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)  # common random numbers for every method
+    clean = jax.jit(jax.vmap(lambda p, d: jnp.mean(rollout.episode_returns(env, act_fn(p), keys, d)),
+                             in_axes=(0, None)))
+    cfg = ppo.PPOConfig(num_minibatches=budget.minibatches)
+    strongest = jax.jit(jax.vmap(attack.make_strongest_attack(env, cfg, budget.envs, budget.unroll, budget.iterations,
+                                                              keys), in_axes=(0, 0, 0, None)))
+    return clean, strongest
+
+
+def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
+                      fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
+                      budget: AttackBudget = AttackBudget(), log=print) -> dict[str, list[float]]:
+    """{condition: mean normalized return per policy seed} for stacked `policies` [S].
+
+    The env is the task with α from each condition (not a training range) and the history the policy reads;
+    neither changes the episodes' draws, so every method sees the same drones, starts and noise."""
+    clean, strongest = _programs(task_cfg, policies.history_len, episodes, seed, budget)
+    n_seeds = jax.tree.leaves(policies)[0].shape[0]
+    out: dict[str, list[float]] = {}
+    for name in fixed:
+        out[name] = np.asarray(clean(policies, tasks.Disturbance.parse(name))).tolist()
+    if learned:
+        cfg = ppo.PPOConfig(num_minibatches=budget.minibatches)
+        for j, (name, alpha) in enumerate(learned):
+            t0 = time.perf_counter()
+            fresh = stack([attack.fresh_adversaries(jax.random.PRNGKey(seed + 7919 * j + i), budget.seeds, cfg)
+                           for i in range(n_seeds)])
+            k = jax.random.split(jax.random.PRNGKey(seed + 104729 + j), n_seeds * budget.seeds)
+            per_adv = np.asarray(strongest(policies, fresh, k.reshape(n_seeds, budget.seeds, -1), jnp.float32(alpha)))
+            out[name] = per_adv.min(axis=1).tolist()  # the strongest adversary seed counts
+            out[name + ":per_adversary"] = per_adv.tolist()
+            log(f"  {name} (α = {alpha:g}): {per_adv.min(axis=1).mean():.3f} ({time.perf_counter() - t0:.0f} s)")
+    return out
+
+
+def summarize(per_cond: dict[str, list[float]], learned_main: list[str]) -> dict[str, Any]:
+    """Per condition mean ± std across seeds; categories noise / random / learned (the α_train multiples) and the
+    overall average (no disturbance + the three categories' nine conditions), each mean ± std across seeds."""
+    conds = {k: v for k, v in per_cond.items() if not k.endswith(":per_adversary")}
+    table = {k: {"per_seed": v, "mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in conds.items()}
+    cats = dict(CATEGORIES, learned=tuple(learned_main))
+    summary: dict[str, Any] = {}
+    members: list[str] = ["none"] if "none" in conds else []
+    for cat, names in cats.items():
+        names = [n for n in names if n in conds]
+        if names:
+            per_seed = np.mean([conds[n] for n in names], axis=0)
+            summary[cat] = {"per_seed": per_seed.tolist(), "mean": float(per_seed.mean()), "std": float(per_seed.std())}
+            members += names
+    if members:
+        per_seed = np.mean([conds[n] for n in members], axis=0)
+        summary["overall"] = {"per_seed": per_seed.tolist(), "mean": float(per_seed.mean()),
+                              "std": float(per_seed.std()), "conditions": members}
+    return {"conditions": table, "categories": summary}
+
+
+def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int = 12345, task: str | None = None,
+                  learned: bool = True, literal: bool = True, budget: AttackBudget = AttackBudget(),
+                  alpha_train: float = ALPHA_TRAIN, log=print) -> dict[str, Any]:
+    """Evaluate several runs (e.g. one per method) on the same episodes → the suite's result dict."""
+    loaded = [(Path(d), *load_run(d)) for d in run_dirs]
+    task_names = {task or c.task for _, c, _ in loaded}
+    controllers = {c.controller for _, c, _ in loaded}
+    if len(task_names) > 1 or len(controllers) > 1:
+        raise ValueError(f"runs of different tasks/controllers cannot share a table: tasks {sorted(task_names)}, "
+                         f"controllers {sorted(controllers)} (pass --task to evaluate all on one task)")
+    conds = learned_conditions(alpha_train, literal) if learned else []
+    learned_main = [n for n, _ in conds[:len(LEARNED_MULTIPLES)]]
+    out: dict[str, Any] = {"task": task_names.pop(), "controller": controllers.pop(), "episodes": episodes,
+                           "eval_seed": seed, "alpha_train": alpha_train, "learned_alphas": dict(conds),
+                           "attack_budget": {**dataclasses.asdict(budget), "env_steps_per_adversary": budget.env_steps},
+                           "runs": []}
+    for run_dir, cfg, policies in loaded:
+        t0 = time.perf_counter()
+        task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
+        log(f"{run_dir}: {cfg.method}, {jax.tree.leaves(policies)[0].shape[0]} seed(s)")
+        per = evaluate_policies(task_cfg, policies, episodes=episodes, seed=seed, learned=conds, budget=budget,
+                                log=log)
+        out["runs"].append({"run_dir": str(run_dir), "method": cfg.method, "seeds": len(per["none"]),
+                            **summarize(per, learned_main),
+                            "per_adversary": {k: v for k, v in per.items() if k.endswith(":per_adversary")},
+                            "seconds": time.perf_counter() - t0})
+    return out
+
+
+def markdown(res: dict[str, Any], paper: dict[str, dict[str, float]] | None = None) -> str:
+    """The paper's layout: a row per method; per-condition means, category mean ± std across seeds, overall."""
+    names = [n for n in ("none", *CATEGORIES["noise"], *CATEGORIES["random"]) if n in res["runs"][0]["conditions"]]
+    learned = [n for n in res["learned_alphas"] if n in res["runs"][0]["conditions"]]
+    head = ["method", *names, *[f"{n} (α={res['learned_alphas'][n]:g})" for n in learned], "noise", "random",
+            "learned", "overall"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in res["runs"]:
+        c, cat = r["conditions"], r["categories"]
+        cells = [r["method"]] + [f"{c[n]['mean']:.3f}" for n in names + learned]
+        cells += [f"{cat[k]['mean']:.3f} ± {cat[k]['std']:.3f}" if k in cat else "–"
+                  for k in ("noise", "random", "learned", "overall")]
+        lines.append("| " + " | ".join(cells) + " |")
+        if paper and r["method"] in paper:
+            p = paper[r["method"]]
+            lines.append("| " + " | ".join([f"{r['method']} (paper)"] + [f"{p[n]:.3f}" if n in p else "–"
+                                                                          for n in head[1:]]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_bars(res: dict[str, Any], path: str | Path) -> None:
+    """Grouped bars: a group per condition, a bar per method (mean across seeds, std as error bars)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conds = [n for n in res["runs"][0]["conditions"]]
+    fig, ax = plt.subplots(figsize=(max(8, 0.9 * len(conds) * max(1, len(res["runs"])) / 2), 4))
+    width = 0.8 / len(res["runs"])
+    for i, r in enumerate(res["runs"]):
+        x = np.arange(len(conds)) + i * width
+        ax.bar(x, [r["conditions"][n]["mean"] for n in conds], width, yerr=[r["conditions"][n]["std"] for n in conds],
+               label=r["method"], capsize=2)
+    ax.set_xticks(np.arange(len(conds)) + 0.4 - width / 2, conds, rotation=45, ha="right")
+    ax.set_ylabel("normalized return")
+    ax.set_ylim(0, 1)
+    ax.set_title(f"{res['task']} ({res['controller']}): {res['episodes']} episodes per seed, common random numbers")
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m reforma_jax.evaluate", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m reforma_jax.evaluate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
     ap.add_argument("--episodes", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=12345, help="seed of the evaluation episodes (shared by all runs)")
-    ap.add_argument("--disturbance", default="none", help="none, noiseX/Y/Z, randomX/Y/Z")
-    ap.add_argument("--task", default=None, help="evaluate on another task than the run's")
-    ap.add_argument("--json", default=None, help="also write the results to this file")
+    ap.add_argument("--task", default=None, help="evaluate on another task than the runs'")
+    ap.add_argument("--no-learned", action="store_true", help="skip the learned-adversary conditions")
+    ap.add_argument("--no-literal", action="store_true", help="skip the paper's literal α rows")
+    ap.add_argument("--adv-seeds", type=int, default=AttackBudget.seeds)
+    ap.add_argument("--adv-iters", type=int, default=AttackBudget.iterations)
+    ap.add_argument("--adv-envs", type=int, default=AttackBudget.envs)
+    ap.add_argument("--json", default=None, help="write every number to this file")
+    ap.add_argument("--md", default=None, help="write the markdown table to this file")
+    ap.add_argument("--png", default=None, help="write the bar chart to this file")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error(f"--episodes must be >= 1, got {args.episodes}")
     try:
-        tasks.Disturbance.parse(args.disturbance)
+        budget = AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs)
         if args.task is not None:
             tasks.task_config(args.task)
     except ValueError as e:
         ap.error(str(e))
-    results = []
-    for rd in args.run_dirs:
-        try:
-            r = evaluate_run(rd, episodes=args.episodes, seed=args.seed, disturbance=args.disturbance,
-                             task=args.task)
-        except checkpoint.CheckpointError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        results.append(r)
-        print(f"{rd}: {r['task']}/{r['method']}/{r['controller']}, disturbance {r['disturbance']}: normalized return "
-              f"{r['mean']:.3f} ± {r['std']:.3f} over {len(r['per_seed'])} seed(s) x {r['episodes']} episodes",
-              flush=True)
+    try:
+        res = evaluate_runs(args.run_dirs, episodes=args.episodes, seed=args.seed, task=args.task,
+                            learned=not args.no_learned, literal=not args.no_literal, budget=budget)
+    except (checkpoint.CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    table = markdown(res)
+    print(table, flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    if args.md:
+        Path(args.md).write_text(table)
+    if args.png:
+        plot_bars(res, args.png)
     return 0
 
 

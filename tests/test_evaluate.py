@@ -1,0 +1,80 @@
+"""The evaluation suite (reforma_jax/evaluate.py): every row end to end on tiny policies, returns in [0, 1],
+common random numbers across methods, the table/JSON/PNG outputs, and clear errors for bad run dirs."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from reforma_jax import evaluate, tasks
+from reforma_jax.config import build_config
+from reforma_jax.policy import Policy, export_policy
+from reforma_jax.rl import networks
+
+TINY_BUDGET = evaluate.AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2)
+
+
+def _fake_run(path, method, key, task="hover", seeds=2):
+    """A run directory holding untrained exported policies (what a finished run leaves)."""
+    cfg = build_config("tiny", {"method": "ppo", "task": task, "task.episode_s": 0.5})
+    d = cfg.to_dict()
+    d["method"] = method  # a label for the table; the policies are memoryless either way
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps({**d, "method": "ppo"}))
+    for i in range(seeds):
+        p = networks.init_params(jax.random.PRNGKey(key + i), tasks.OBS_DIM, 0, tasks.ACT_DIM, cfg.ppo.network)
+        export_policy(path / f"policy_seed{i}", Policy(p), {"task": task, "method": method})
+    return path
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    a = _fake_run(root / "a", "ppo", 0)
+    b = _fake_run(root / "b", "ppo", 0)  # the same policies as a: must score identically
+    c = _fake_run(root / "c", "ppo", 10)
+    res = evaluate.evaluate_runs([a, b, c], episodes=8, budget=TINY_BUDGET, log=lambda *_: None)
+    return root, res
+
+
+def test_every_row_and_returns_in_unit_interval(suite):
+    _, res = suite
+    expected = list(evaluate.FIXED) + [n for n, _ in evaluate.learned_conditions()]
+    assert [n for n, _ in evaluate.learned_conditions()][:3] == ["learned0.5x", "learned1x", "learned1.5x"]
+    for r in res["runs"]:
+        assert list(r["conditions"]) == expected and r["seeds"] == 2
+        for c in r["conditions"].values():
+            assert len(c["per_seed"]) == 2 and all(0.0 <= x <= 1.0 for x in c["per_seed"])
+        assert set(r["categories"]) == {"noise", "random", "learned", "overall"}
+        assert len(r["categories"]["overall"]["conditions"]) == 10  # none + 3 noise + 3 random + 3 learned
+        assert np.array(r["per_adversary"]["learned1x:per_adversary"]).shape == (2, 2)
+    assert res["attack_budget"]["env_steps_per_adversary"] == 2 * 16 * 8
+
+
+def test_common_random_numbers_across_methods(suite):
+    _, res = suite
+    a, b, c = res["runs"]
+    for name in evaluate.FIXED:  # the same policy in two run dirs: bit-identical episodes, noise included
+        assert a["conditions"][name]["per_seed"] == b["conditions"][name]["per_seed"], name
+    assert a["conditions"]["none"]["per_seed"] != c["conditions"]["none"]["per_seed"]
+    # disturbances change the outcome (the suite really applies them)
+    assert a["conditions"]["randomZ"]["per_seed"] != a["conditions"]["none"]["per_seed"]
+
+
+def test_outputs_and_cli_errors(suite, tmp_path, capsys):
+    root, res = suite
+    md = evaluate.markdown(res)
+    assert md.count("\n") == 2 + 3 and "learned1x (α=0.4)" in md and "± " in md
+    evaluate.plot_bars(res, tmp_path / "bars.png")
+    assert (tmp_path / "bars.png").stat().st_size > 1000
+    assert evaluate.main([str(tmp_path / "nope")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert evaluate.main([str(root)]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+    _fake_run(tmp_path / "gate", "ppo", 0, task="gate", seeds=1)
+    assert evaluate.main([str(root / "a"), str(tmp_path / "gate"), "--no-learned", "--episodes", "4"]) == 2
+    assert "cannot share a table" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        evaluate.main([str(root / "a"), "--adv-seeds", "0"])
+    assert "seeds must be >= 1" in capsys.readouterr().err

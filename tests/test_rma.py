@@ -41,6 +41,16 @@ def test_shapes():
     assert history.bytes_per_env(300) == 300 * 24 * 4  # 28.8 kB per env
 
 
+def test_temporal_conv_is_a_convolution():
+    conv = rma.TemporalConv(5, 8, 4)
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 40, 3))
+    v = conv.init(jax.random.PRNGKey(1), x)
+    y = conv.apply(v, x)
+    k = v["params"]["kernel"]["kernel"].reshape(8, 3, 5)  # patches are [kernel, channel]-major
+    ref = jax.lax.conv_general_dilated(x, k, (4,), "VALID", dimension_numbers=("NWC", "WIO", "NWC"))
+    np.testing.assert_allclose(np.asarray(y), np.asarray(ref + v["params"]["kernel"]["bias"]), rtol=1e-5, atol=1e-5)
+
+
 def test_ring_buffer_order_padding_and_reset():
     H = 6
     buf = jnp.zeros((H, 2))

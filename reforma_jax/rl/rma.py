@@ -73,6 +73,24 @@ def latent_or_none(params: ACParams, obs: jax.Array, side: jax.Array) -> jax.Arr
 
 
 # --- phase 2: the adaptation module ρ (eq. 5) ---------------------------------------------------------------
+class TemporalConv(nn.Module):
+    """1-D 'valid' convolution over time as patches @ kernel: [..., L, C] → [..., (L − k) // s + 1, features].
+
+    Written as strided slices and one matmul rather than `nn.Conv`: identical maths, but the gradient of XLA:CPU's
+    convolution inside the vmapped, scanned phase-2 program ran ~17x slower than the whole rest of the step."""
+
+    features: int
+    kernel: int
+    stride: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        n = (x.shape[-2] - self.kernel) // self.stride + 1
+        span = self.stride * (n - 1) + 1
+        patches = jnp.concatenate([x[..., j:j + span:self.stride, :] for j in range(self.kernel)], axis=-1)
+        return nn.Dense(self.features, name="kernel")(patches)  # [..., n, kernel · C] @ [kernel · C, features]
+
+
 class AdaptationModule(nn.Module):
     """ρ: history window [..., H, d] → ẑ [..., latent_dim]. RMA's architecture: per-step MLP embedding to 32,
     three 1-D convolutions over time (32 channels; kernel/stride 8/4, 5/1, 5/1), flatten, linear, tanh."""
@@ -85,7 +103,7 @@ class AdaptationModule(nn.Module):
     def __call__(self, w: jax.Array) -> jax.Array:
         x = jnp.tanh(nn.Dense(self.embed, name="embed")(w))
         for i, (k, s) in enumerate(CONVS):
-            x = jnp.tanh(nn.Conv(self.channels, (k,), strides=(s,), padding="VALID", name=f"conv{i}")(x))
+            x = jnp.tanh(TemporalConv(self.channels, k, s, name=f"conv{i}")(x))
         x = x.reshape(x.shape[:-2] + (-1,))
         return jnp.tanh(nn.Dense(self.latent_dim, name="out")(x))
 

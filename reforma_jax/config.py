@@ -163,7 +163,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                 ppo=dict(num_minibatches=8, num_epochs=4)),
     # A 2-core CPU: finishes in about 15 min and still hovers (see README / BENCHMARKS.md).
     "cpu": dict(num_envs=256, unroll=32, total_steps=8_000_000, iters_per_chunk=10, eval_episodes=256,
-                adapt_steps=2_000_000, score_episodes=16,
+                adapt_steps=1_000_000, score_episodes=16,
                 ppo=dict(num_minibatches=4, num_epochs=4)),
     # Tests and smoke runs.
     "tiny": dict(num_envs=16, unroll=8, total_steps=1024, iters_per_chunk=2, eval_episodes=8,

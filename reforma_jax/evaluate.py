@@ -189,6 +189,7 @@ def markdown(res: dict[str, Any], paper: dict[str, dict[str, float]] | None = No
     """The paper's layout: a row per method; per-condition means, category mean ± std across seeds, overall."""
     names = [n for n in ("none", *CATEGORIES["noise"], *CATEGORIES["random"]) if n in res["runs"][0]["conditions"]]
     learned = [n for n in res["learned_alphas"] if n in res["runs"][0]["conditions"]]
+    keys = [*names, *learned, "noise", "random", "learned", "overall"]
     head = ["method", *names, *[f"{n} (α={res['learned_alphas'][n]:g})" for n in learned], "noise", "random",
             "learned", "overall"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -198,10 +199,8 @@ def markdown(res: dict[str, Any], paper: dict[str, dict[str, float]] | None = No
         cells += [f"{cat[k]['mean']:.3f} ± {cat[k]['std']:.3f}" if k in cat else "–"
                   for k in ("noise", "random", "learned", "overall")]
         lines.append("| " + " | ".join(cells) + " |")
-        if paper and r["method"] in paper:
-            p = paper[r["method"]]
-            lines.append("| " + " | ".join([f"{r['method']} (paper)"] + [f"{p[n]:.3f}" if n in p else "–"
-                                                                          for n in head[1:]]) + " |")
+    for method, p in (paper or {}).items():  # the paper's values (its learned category is at its literal α)
+        lines.append("| " + " | ".join([f"{method} (paper)"] + [f"{p[k]:.2f}" if k in p else "–" for k in keys]) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -64,19 +64,21 @@ def latent_diagnostics(cfg, run_dir: Path, episodes: int = 256, warmup: int = 10
         alive = out["alive"]
         se = np.sum((out["z"] - out["z_hat"]) ** 2, axis=-1)
         mse = float(se[alive].mean())
+        z_var = float(np.sum(np.var(out["z"][alive], axis=0)))  # MSE of predicting z by its mean: the scale
         late = alive & (np.arange(alive.shape[0])[:, None] >= warmup)
         ok = late.sum(0) >= 20  # episodes that lived past the warm-up
         zbar = (out["z_hat"] * late[..., None]).sum(0)[ok] / late.sum(0)[ok][:, None]
         a = out["alpha"][0][ok]
         n = len(a) // 2
         if n < 10:
-            rows.append({"mse": mse, "spearman": float("nan"), "episodes_used": int(ok.sum())})
+            rows.append({"mse": mse, "z_var": z_var, "spearman": float("nan"), "episodes_used": int(ok.sum())})
             continue
         X = np.c_[zbar, np.ones(len(a))]
         w, *_ = np.linalg.lstsq(X[:n], a[:n], rcond=None)
         rho_s = stats.spearmanr(X[n:] @ w, a[n:]).statistic
-        rows.append({"mse": mse, "spearman": float(rho_s), "episodes_used": int(ok.sum())})
+        rows.append({"mse": mse, "z_var": z_var, "spearman": float(rho_s), "episodes_used": int(ok.sum())})
     return {"per_seed": rows, "mse_mean": float(np.mean([r["mse"] for r in rows])),
+            "z_var_mean": float(np.mean([r["z_var"] for r in rows])),
             "spearman_mean": float(np.nanmean([r["spearman"] for r in rows])), "episodes": episodes,
             "warmup_steps": warmup}
 
@@ -151,7 +153,8 @@ def table(res: dict, args) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for m, s in res["runs"].items():
         lat = s.get("latent")
-        extra = f"{lat['mse_mean']:.4f} | {lat['spearman_mean']:.2f}" if lat else "– | –"
+        extra = (f"{lat['mse_mean']:.4f} (var z {lat['z_var_mean']:.3f}) | {lat['spearman_mean']:.2f}" if lat
+                 else "– | –")
         la, cl = s["learned_alpha_train"], s["undisturbed_same_episodes"]
         print(f"| {m} | {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} | {cl['mean']:.3f} ± "
               f"{cl['std']:.3f} | {la['mean']:.3f} ± "

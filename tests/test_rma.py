@@ -41,6 +41,25 @@ def test_shapes():
     assert history.bytes_per_env(300) == 300 * 24 * 4  # 28.8 kB per env
 
 
+def test_factor_encoder_is_trained_through_the_policy_loss():
+    """Phase 1 is end to end: one PPO update on a REFORMA rollout moves μ's weights (eq. 4)."""
+    cfg = NET.replace(num_minibatches=2, num_epochs=1)
+    ts = ppo.init_train_state(jax.random.PRNGKey(0), tasks.OBS_DIM, rma.SIDE_DIM, tasks.ACT_DIM, cfg)
+    k = jax.random.split(jax.random.PRNGKey(1), 4)
+    T, B = 4, 8
+    obs = jax.random.normal(k[0], (T, B, tasks.OBS_DIM))
+    side = jax.random.normal(k[1], (T, B, rma.SIDE_DIM))
+    z = rma.factor_latent(ts.params, obs, side)
+    _, raw, lp = networks.sample_action(ts.params, obs, k[2], z)
+    tr = ppo.Transition(obs=obs, priv=side, raw_action=raw, log_prob=lp, value=jnp.zeros((T, B)),
+                        reward=jax.random.uniform(k[3], (T, B)), next_value=jnp.zeros((T, B)),
+                        terminated=jnp.zeros((T, B), bool), done=jnp.zeros((T, B), bool))
+    new, _ = jax.jit(lambda s, t: ppo.update(s, t, jax.random.PRNGKey(2), cfg))(ts, tr)
+    moved = [not np.allclose(a, b) for a, b in zip(jax.tree.leaves(ts.params.encoder),
+                                                    jax.tree.leaves(new.params.encoder), strict=True)]
+    assert all(moved)
+
+
 def test_temporal_conv_is_a_convolution():
     conv = rma.TemporalConv(5, 8, 4)
     x = jax.random.normal(jax.random.PRNGKey(0), (2, 40, 3))

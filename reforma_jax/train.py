@@ -58,9 +58,10 @@ class TrainCarry:
 
 @dataclass(frozen=True)
 class Trainer:
-    """Functions of one seed: init(key) → carry (eager), init_seeds(keys) → stacked carries, and the pure, jittable
-    chunk(carry) → (carry, metrics [iters_per_chunk]) and evaluate(carry, keys) → normalized returns [N] (vmap
-    them over seeds)."""
+    """One training phase's functions of one seed (phase 1: `make_train`, phase 2: `make_adapt`): init → carry
+    (eager; phase 1 takes a key, phase 2 the phase-1 carry and a key), init_seeds → carries stacked over seeds, and
+    the pure, jittable chunk(carry) → (carry, metrics [iters_per_chunk]) and evaluate(carry, keys) → normalized
+    returns [N] (phase 2: of the deployment policy π(s, ā, ρ(history))); vmap them over seeds."""
 
     cfg: TrainConfig
     env: tasks.Env
@@ -162,26 +163,12 @@ class AdaptCarry:
     iteration: jax.Array
 
 
-@dataclass(frozen=True)
-class Adapter:
-    """Phase 2's functions of one seed, as `Trainer`: init(phase-1 carry, key) (eager), init_seeds, chunk, and
-    evaluate(carry, keys) with the deployment policy π(s, ā, ρ(history))."""
-
-    cfg: TrainConfig
-    env: tasks.Env
-    init: Any
-    init_seeds: Any
-    chunk: Any
-    evaluate: Any
-    compiled: dict = field(default_factory=dict, repr=False)  # see `_compiled`
-
-
 def deployment_policy(cfg: TrainConfig, carry: AdaptCarry) -> pol.Policy:
     return pol.Policy(params=carry.protagonist, rho=carry.adapt.rho, variant=cfg.method, history_len=cfg.history_len)
 
 
 @functools.lru_cache(maxsize=8)
-def make_adapt(cfg: TrainConfig) -> Adapter:
+def make_adapt(cfg: TrainConfig) -> Trainer:
     """Phase 2's programs for a REFORMA `cfg` (memoized like `make_train`)."""
     if not cfg.is_reforma:
         raise ValueError(f"phase 2 (the adaptation module) is REFORMA's; method is {cfg.method}")
@@ -224,7 +211,7 @@ def make_adapt(cfg: TrainConfig) -> Adapter:
     def evaluate(carry: AdaptCarry, keys: jax.Array) -> jax.Array:
         return rollout.episode_returns(env, pol.act_fn(deployment_policy(cfg, carry)), keys)
 
-    return Adapter(cfg=cfg, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
+    return Trainer(cfg=cfg, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
 
 
 def trace_latents(cfg: TrainConfig, carry: AdaptCarry, keys: jax.Array, alpha: jax.Array | None = None,
@@ -265,7 +252,7 @@ def _mean(x: np.ndarray) -> float:
 
 
 # --- the host loop --------------------------------------------------------------------------------------------
-def _compiled(program: Trainer | Adapter, carry: Any) -> tuple[Any, Any, float]:
+def _compiled(program: Trainer, carry: Any) -> tuple[Any, Any, float]:
     """The seeds-vmapped chunk compiled for this carry's shapes (once per program and shapes: a resume in the same
     process neither retraces nor recompiles), the jitted vmapped evaluation, and the compile seconds."""
     key = (jax.tree.structure(carry), tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(carry)))
@@ -279,7 +266,7 @@ class _Phase:
     """One training phase as the host loop sees it."""
 
     name: str  # "phase1" / "phase2"
-    program: Any  # Trainer or Adapter
+    program: Trainer
     num_chunks: int
     ckpt_dir: Path
     metrics_path: Path

@@ -1,12 +1,22 @@
 """Reproduce the paper's Table II (hover) and Table III (gate): train every method with --seeds seeds (vmapped) and
 run the whole evaluation suite (`reforma_jax.evaluate`) on the same episodes for all of them.
 
-    PYTHONUNBUFFERED=1 python experiments/paper_tables.py --task hover --out experiments/results
-    PYTHONUNBUFFERED=1 python experiments/paper_tables.py --task gate --controller cascade --out experiments/results
+One process, everything (train → evaluate → table):
 
-Writes `table2_hover[_cascade].{json,md,png}` or `table3_gate[_cascade].{json,md,png}`: the paper's values side by
-side, the exact command, every config, versions, device and wall times. `--steps` below what convergence needs is
-stated in the markdown file's header.
+    PYTHONUNBUFFERED=1 python experiments/paper_tables.py all --task hover --out experiments/results
+
+Or in stages, so one GPU session can run several processes side by side and a later session can pick up the
+trained policies (what the committed tables did; see their `commands`):
+
+    python experiments/paper_tables.py train --task hover --methods ppo,rarl,rolah --keep $OUT/runs
+    python experiments/paper_tables.py evaluate --task hover --runs $OUT/runs --methods ppo --part $OUT/parts/hover_ppo.json
+    python experiments/paper_tables.py table --task hover --runs runs --parts parts --out experiments/results
+
+`train` keeps of each run what evaluation and the record need (config, summary, exported policies, curves and, for
+REFORMA, the phase-2 latent diagnostics), not the checkpoints. `evaluate` writes one part per method: the episodes
+and adversary seeds depend on the evaluation seed only, so parts made in different processes share common random
+numbers. `table` merges the parts into `table2_hover[_cascade].{json,md,png}` or `table3_gate[_cascade].…`, with the
+paper's values, significance tests across seeds, the exact commands, configs, versions, devices and wall times.
 """
 
 from __future__ import annotations
@@ -16,10 +26,16 @@ import json
 import shutil
 import sys
 import time
+from itertools import combinations
 from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
 
 from reforma_jax import evaluate, train
 from reforma_jax.config import build_config
+from reforma_jax.latent import latent_diagnostics
 from reforma_jax.runlog import versions
 
 METHODS = ("ppo", "rarl", "rolah", "reforma", "reforma-n")
@@ -37,6 +53,10 @@ _PAPER = {
              (0.18, 0.20, 0.34, 0.41), (0.11, 0.15, 0.12, 0.25), (0.74, 0.73, 0.84, 0.82), (0.39, 0.64, 0.70, 0.70),
              (0.17, 0.21, 0.29, 0.39), (0.49, 0.56, 0.64, 0.66)),
 }
+# What a run keeps for evaluation and the record (no checkpoints: they hold the herd and optimizer states).
+_KEEP = ("config.json", "versions.json", "summary.json", "latent.json", "metrics.jsonl", "metrics_phase2.jsonl",
+         "evals.json", "evals_phase2.json", "learning_curve.png", "learning_curve_phase2.png")
+SIGNIFICANCE = ("none", "noise", "random", "learned", "overall")
 
 
 def paper_values(task: str) -> dict[str, dict[str, float]]:
@@ -44,10 +64,171 @@ def paper_values(task: str) -> dict[str, dict[str, float]]:
     return {m: {r: vals[j] for r, vals in zip(_ROWS, _PAPER[task], strict=True)} for j, m in enumerate(_PAPER_COLUMNS)}
 
 
+def table_name(task: str, controller: str) -> str:
+    return f"table{2 if task == 'hover' else 3}_{task}" + ("" if controller == "parity" else f"_{controller}")
+
+
+def _command() -> str:
+    return " ".join([Path(sys.executable).name, *sys.argv])
+
+
+def _methods(text: str) -> list[str]:
+    out = [m for m in text.split(",") if m]
+    bad = [m for m in out if m not in METHODS]
+    if bad or not out:
+        raise SystemExit(f"error: unknown method(s) {bad or text!r}; valid: {', '.join(METHODS)}")
+    return out
+
+
+def train_methods(args, keep: Path) -> None:
+    """Train each method (seeds vmapped) into --work, then copy what the table needs to keep/<table>_<method>."""
+    t0 = time.perf_counter()
+    name = table_name(args.task, args.controller)
+    for method in _methods(args.methods):
+        if time.perf_counter() - t0 > args.deadline_s:
+            print(f"skipping {method}: past --deadline-s {args.deadline_s:g}", flush=True)
+            continue
+        over = {"task": args.task, "method": method, "seeds": args.seeds, "total_steps": int(args.steps),
+                "controller": args.controller}
+        if method.startswith("reforma"):
+            over["adapt_steps"] = int(args.adapt_steps)
+        cfg = build_config(args.preset, over)
+        d = Path(args.work) / f"{name}_{method}"
+        shutil.rmtree(d, ignore_errors=True)
+        s = train.run(cfg, d, progress=False)
+        (d / "train_command.txt").write_text(_command() + "\n")
+        msg = ""
+        if cfg.is_reforma:
+            lat = latent_diagnostics(cfg, d)
+            (d / "latent.json").write_text(json.dumps(lat, indent=2))
+            msg = (f"; phase-2 MSE {lat['mse_mean']:.3f} (var z {lat['z_var_mean']:.2f}), Spearman(α, ẑ) "
+                   f"{lat['spearman_mean']:.2f} (z: {lat['spearman_privileged_z_mean']:.2f})")
+        print(f"trained {name}/{method}: {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} "
+              f"(wall {s['wall_s']:.0f} s, train {s['train_s']:.0f} s, compile {s['compile_s']:.0f} s){msg}",
+              flush=True)
+        if keep.resolve() != Path(args.work).resolve():
+            dst = keep / d.name
+            shutil.rmtree(dst, ignore_errors=True)
+            dst.mkdir(parents=True)
+            for f in (*_KEEP, "train_command.txt"):
+                if (d / f).is_file():
+                    shutil.copy(d / f, dst / f)
+            for p in d.glob("policy_seed*"):
+                shutil.copytree(p, dst / p.name)
+
+
+def _budget(args) -> evaluate.AttackBudget:
+    return evaluate.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs)
+
+
+def evaluate_methods(args, runs: Path) -> dict[str, Any]:
+    """One part: the suite on the given methods' runs (common random numbers: the episodes and adversary seeds
+    depend on the evaluation seed only)."""
+    t0 = time.perf_counter()
+    name = table_name(args.task, args.controller)
+    dirs = [runs / f"{name}_{m}" for m in _methods(args.methods)]
+    res = evaluate.evaluate_runs(dirs, episodes=args.episodes, budget=_budget(args))
+    return res | {"command": _command(), "versions": versions(), "wall_s": time.perf_counter() - t0}
+
+
+def significance(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per pair of methods and category: Welch's t-test and the Mann–Whitney U test across seeds (two-sided)."""
+    by = {r["method"]: r for r in runs}
+    out = []
+    for a, b in combinations([m for m in METHODS if m in by], 2):
+        for cat in SIGNIFICANCE:
+            src = "conditions" if cat == "none" else "categories"
+            if cat not in by[a][src] or cat not in by[b][src]:
+                continue
+            x, y = np.asarray(by[a][src][cat]["per_seed"]), np.asarray(by[b][src][cat]["per_seed"])
+            t = stats.ttest_ind(x, y, equal_var=False)
+            u = stats.mannwhitneyu(x, y, alternative="two-sided")
+            out.append({"a": a, "b": b, "category": cat, "mean_a": float(x.mean()), "mean_b": float(y.mean()),
+                        "diff": float(x.mean() - y.mean()), "welch_p": float(t.pvalue),
+                        "mannwhitney_p": float(u.pvalue), "seeds": [len(x), len(y)]})
+    return out
+
+
+def make_table(args, runs: Path, parts: list[dict[str, Any]], out: Path) -> dict[str, Any]:
+    """Merge parts (in METHODS order) into the table files; returns the merged result."""
+    if not parts:
+        raise SystemExit("error: no evaluation parts to merge")
+    keys = ("task", "controller", "episodes", "eval_seed", "alpha_train", "attack_budget")
+    for p in parts[1:]:
+        diff = [k for k in keys if p[k] != parts[0][k]]
+        if diff:
+            raise SystemExit(f"error: evaluation parts disagree on {diff}: they are not one table")
+    res = {k: parts[0][k] for k in (*keys, "learned_alphas")}
+    res["runs"] = sorted([r for p in parts for r in p["runs"]], key=lambda r: METHODS.index(r["method"]))
+    name = table_name(res["task"], res["controller"])
+    training = {}
+    for r in res["runs"]:
+        d = runs / f"{name}_{r['method']}"
+        s = json.loads((d / "summary.json").read_text())
+        rec = {k: v for k, v in s.items() if k not in ("phase1", "phase2")}
+        rec["config"] = json.loads((d / "config.json").read_text())
+        rec["versions"] = json.loads((d / "versions.json").read_text())
+        if (d / "train_command.txt").is_file():
+            rec["command"] = (d / "train_command.txt").read_text().strip()
+        if (d / "latent.json").is_file():
+            rec["latent"] = json.loads((d / "latent.json").read_text())
+        training[r["method"]] = rec
+    res.update({"training": training, "evaluation": [{k: p[k] for k in ("command", "versions", "wall_s")}
+                                                      for p in parts],
+                "significance": significance(res["runs"]), "paper": paper_values(res["task"]),
+                "table_command": _command()})
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(res, indent=2))
+    text = header(name, res) + evaluate.markdown(res, paper_values(res["task"])) + "\n" + significance_md(res)
+    (out / f"{name}.md").write_text(text)
+    evaluate.plot_bars(res, out / f"{name}.png")
+    print(text)
+    return res
+
+
+def header(name: str, res: dict[str, Any]) -> str:
+    tr = next(iter(res["training"].values()))
+    cfg, b = tr["config"], res["attack_budget"]
+    refs = [t for t in res["training"].values() if t["config"]["method"].startswith("reforma")]
+    devices = sorted({t["versions"]["devices"][0] for t in res["training"].values()}
+                     | {e["versions"]["devices"][0] for e in res["evaluation"]})
+    lines = [f"# {name}", "",
+             f"{tr['config']['seeds']} seeds per method (vmapped), {cfg['total_steps']:,} env steps per seed"
+             + (f" (REFORMA / REFORMA-n: + {refs[0]['config']['adapt_steps']:,} in phase 2)" if refs else "")
+             + f", preset `{cfg['num_envs']}` envs × {cfg['unroll']} steps per iteration; {res['episodes']} "
+               f"evaluation episodes (common random numbers, seed {res['eval_seed']}); learned adversary: strongest "
+               f"of {b['seeds']} fresh adversaries, {b['env_steps_per_adversary']:,} env steps each. "
+               f"α_train = {res['alpha_train']}. Devices: {', '.join(devices)}.", "",
+             "Rows marked (paper) are the paper's values; its learned rows and category are at its literal α = "
+             "0.005 / 0.01 / 0.015 (ours: the α_train multiples; the literal α are the extra `learned@` columns).",
+             "", "Commands:", ""]
+    lines += [f"- train {m}: `{t.get('command', '?')}` (wall {t['wall_s']:.0f} s, train {t['train_s']:.0f} s, "
+              f"compile {t['compile_s']:.0f} s)" for m, t in res["training"].items()]
+    lines += [f"- evaluate: `{e['command']}` (wall {e['wall_s']:.0f} s)" for e in res["evaluation"]]
+    lines += [f"- table: `{res['table_command']}`", ""]
+    for m, t in res["training"].items():
+        if "latent" in t:
+            lat = t["latent"]
+            lines.append(f"- {m} phase 2: held-out MSE(z, ẑ) {lat['mse_mean']:.3f} (var z {lat['z_var_mean']:.2f}); "
+                         f"Spearman(α, read-out of ẑ) {lat['spearman_mean']:.2f}, of the privileged z "
+                         f"{lat['spearman_privileged_z_mean']:.2f}")
+    return "\n".join(lines) + "\n\n"
+
+
+def significance_md(res: dict[str, Any]) -> str:
+    lines = ["Significance across seeds (two-sided; Welch's t-test / Mann–Whitney U):", "",
+             "| a | b | category | mean a | mean b | a − b | Welch p | MWU p |", "|---|---|---|---|---|---|---|---|"]
+    for s in res["significance"]:
+        lines.append(f"| {s['a']} | {s['b']} | {s['category']} | {s['mean_a']:.3f} | {s['mean_b']:.3f} | "
+                     f"{s['diff']:+.3f} | {s['welch_p']:.2g} | {s['mannwhitney_p']:.2g} |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("stage", choices=("all", "train", "evaluate", "table"))
     ap.add_argument("--task", choices=("hover", "gate"), default="hover")
-    ap.add_argument("--controller", default="parity")
+    ap.add_argument("--controller", choices=("parity", "cascade"), default="parity")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--steps", type=float, default=3e7)
@@ -57,43 +238,33 @@ def main() -> None:
     ap.add_argument("--adv-seeds", type=int, default=evaluate.AttackBudget.seeds)
     ap.add_argument("--adv-iters", type=int, default=evaluate.AttackBudget.iterations)
     ap.add_argument("--adv-envs", type=int, default=evaluate.AttackBudget.envs)
-    ap.add_argument("--runs", default="/tmp/paper_tables", help="where the trained runs go")
+    ap.add_argument("--work", default="/tmp/paper_tables", help="where training writes its runs (with checkpoints)")
+    ap.add_argument("--keep", default=None, help="train: copy what evaluation needs here (default: --work)")
+    ap.add_argument("--runs", default=None, help="evaluate/table: the kept runs (default: --work)")
+    ap.add_argument("--part", default=None, help="evaluate: write this part's JSON here")
+    ap.add_argument("--parts", default=None, help="table: the directory of evaluation parts (*.json)")
+    ap.add_argument("--deadline-s", type=float, default=float("inf"), help="train: start no method past this time")
     ap.add_argument("--out", default="experiments/results")
     args = ap.parse_args()
-    t0 = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    name = f"table{2 if args.task == 'hover' else 3}_{args.task}" + ("" if args.controller == "parity"
-                                                                     else f"_{args.controller}")
-    run_dirs, train_summaries = [], {}
-    for method in args.methods.split(","):
-        over = {"task": args.task, "method": method, "seeds": args.seeds, "total_steps": int(args.steps),
-                "controller": args.controller}
-        if method.startswith("reforma"):
-            over["adapt_steps"] = int(args.adapt_steps)
-        cfg = build_config(args.preset, over)
-        d = Path(args.runs) / f"{name}_{method}"
-        shutil.rmtree(d, ignore_errors=True)
-        s = train.run(cfg, d, progress=False)
-        train_summaries[method] = {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {
-            "config": cfg.to_dict()}
-        print(f"trained {method}: {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} "
-              f"({s['wall_s']:.0f} s)", flush=True)
-        run_dirs.append(d)
-    budget = evaluate.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs)
-    res = evaluate.evaluate_runs(run_dirs, episodes=args.episodes, budget=budget)
-    res.update({"command": " ".join([Path(sys.executable).name, *sys.argv]), "versions": versions(),
-                "training": train_summaries, "wall_s": time.perf_counter() - t0,
-                "paper": paper_values(args.task)})
-    (out / f"{name}.json").write_text(json.dumps(res, indent=2))
-    head = (f"# {name}\n\n`{res['command']}` on {res['versions']['devices'][0]}; {args.seeds} seeds per method, "
-            f"{int(args.steps):,} env steps per seed (REFORMA: + {int(args.adapt_steps):,} in phase 2); "
-            f"{args.episodes} evaluation episodes; learned adversary: strongest of {budget.seeds} seeds, "
-            f"{budget.env_steps:,} env steps each; wall {res['wall_s']:.0f} s. Rows marked (paper) are the "
-            f"paper's values (its learned rows are at α = 0.005 / 0.01 / 0.015).\n\n")
-    (out / f"{name}.md").write_text(head + evaluate.markdown(res, paper_values(args.task)))
-    evaluate.plot_bars(res, out / f"{name}.png")
-    print(head + evaluate.markdown(res, paper_values(args.task)))
+    work = Path(args.work)
+    runs = Path(args.runs or args.keep or work)
+    if args.stage in ("all", "train"):
+        train_methods(args, Path(args.keep or work))
+    if args.stage == "evaluate":
+        part = evaluate_methods(args, runs)
+        path = Path(args.part or (runs / "parts" / f"{args.methods.replace(',', '_')}.json"))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(part, indent=2))
+        print(evaluate.markdown(part))
+    if args.stage == "all":
+        make_table(args, runs, [evaluate_methods(args, runs)], Path(args.out))
+    if args.stage == "table":
+        if not args.parts:
+            raise SystemExit("error: table needs --parts DIR")
+        files = sorted(Path(args.parts).glob("*.json"))
+        parts = [json.loads(f.read_text()) for f in files]
+        parts = [p for p in parts if p["task"] == args.task and p["controller"] == args.controller]
+        make_table(args, runs, parts, Path(args.out))
 
 
 if __name__ == "__main__":

@@ -15,8 +15,6 @@ Writes `<out>/robust_<task>.json` (every number, config, versions), learning cur
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import functools
 import json
 import os
 import shutil
@@ -24,63 +22,22 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from scipy import stats
 
-from reforma_jax import checkpoint, tasks, train
+from reforma_jax import evaluate, tasks, train
 from reforma_jax.config import ALPHA_TRAIN, build_config
-from reforma_jax.policy import act_fn, load_policy
-from reforma_jax.rl import attack, ppo, rollout
+from reforma_jax.latent import latent_diagnostics
 from reforma_jax.runlog import versions
-from reforma_jax.treeutil import index, stack
 
 
-def learned_attack(task_cfg, run_dir: Path, seeds: int, alpha: float, args) -> tuple[np.ndarray, np.ndarray]:
+def learned_attack(task_cfg, run_dir: Path, alpha: float, args) -> tuple[np.ndarray, np.ndarray]:
     """[seeds, adv_seeds] mean return of each trained seed's deployed policy against each fresh adversary, and
-    [seeds] its undisturbed return on the same evaluation episodes (a paired comparison)."""
-    policies = stack([load_policy(run_dir / f"policy_seed{i}")[0] for i in range(seeds)])
-    env = tasks.Env(dataclasses.replace(task_cfg, history_len=policies.history_len))
-    cfg = ppo.PPOConfig(num_minibatches=4)
-    eval_keys = jax.random.split(jax.random.PRNGKey(2027), args.episodes)  # the same episodes for every method
-    strongest = attack.make_strongest_attack(env, cfg, args.adv_envs, 32, args.adv_iters, eval_keys)
-    fresh = stack([attack.fresh_adversaries(jax.random.PRNGKey(100 + i), args.adv_seeds, cfg) for i in range(seeds)])
-    keys = jax.random.split(jax.random.PRNGKey(7), seeds * args.adv_seeds).reshape(seeds, args.adv_seeds, -1)
-    out = jax.jit(jax.vmap(strongest, in_axes=(0, 0, 0, None)))(policies, fresh, keys, jnp.float32(alpha))
-    clean = jax.jit(jax.vmap(lambda p: jnp.mean(rollout.episode_returns(env, act_fn(p), eval_keys))))(policies)
-    return np.asarray(out), np.asarray(clean)
-
-
-def latent_diagnostics(cfg, run_dir: Path, episodes: int = 256, warmup: int = 100) -> dict:
-    """Phase-2 MSE on held-out episodes and the Spearman correlation of α with a linear read-out of ẑ, per seed."""
-    k = train.seed_keys_for(cfg)
-    template = jax.eval_shape(lambda: train.make_adapt(cfg).init_seeds(train.make_train(cfg).init_seeds(k), k))
-    carry, _, _ = checkpoint.restore(run_dir / "checkpoints_phase2", template)
-    keys = jax.random.split(jax.random.PRNGKey(4242), episodes)  # held out: not the training episodes
-    trace = jax.jit(functools.partial(train.trace_latents, cfg))
-    rows = []
-    for i in range(cfg.seeds):
-        out = jax.device_get(trace(index(carry, i), keys))
-        alive = out["alive"]
-        se = np.sum((out["z"] - out["z_hat"]) ** 2, axis=-1)
-        mse = float(se[alive].mean())
-        z_var = float(np.sum(np.var(out["z"][alive], axis=0)))  # MSE of predicting z by its mean: the scale
-        late = alive & (np.arange(alive.shape[0])[:, None] >= warmup)
-        ok = late.sum(0) >= 20  # episodes that lived past the warm-up
-        zbar = (out["z_hat"] * late[..., None]).sum(0)[ok] / late.sum(0)[ok][:, None]
-        a = out["alpha"][0][ok]
-        n = len(a) // 2
-        if n < 10:
-            rows.append({"mse": mse, "z_var": z_var, "spearman": float("nan"), "episodes_used": int(ok.sum())})
-            continue
-        X = np.c_[zbar, np.ones(len(a))]
-        w, *_ = np.linalg.lstsq(X[:n], a[:n], rcond=None)
-        rho_s = stats.spearmanr(X[n:] @ w, a[n:]).statistic
-        rows.append({"mse": mse, "z_var": z_var, "spearman": float(rho_s), "episodes_used": int(ok.sum())})
-    return {"per_seed": rows, "mse_mean": float(np.mean([r["mse"] for r in rows])),
-            "z_var_mean": float(np.mean([r["z_var"] for r in rows])),
-            "spearman_mean": float(np.nanmean([r["spearman"] for r in rows])), "episodes": episodes,
-            "warmup_steps": warmup}
+    [seeds] its undisturbed return on the same evaluation episodes (a paired comparison): the suite's programs."""
+    _, policies = evaluate.load_run(run_dir)
+    budget = evaluate.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs)
+    per = evaluate.evaluate_policies(task_cfg, policies, episodes=args.episodes, fixed=("none",),
+                                     learned=[("learned", alpha)], budget=budget)
+    return np.asarray(per["learned:per_adversary"]), np.asarray(per["none"])
 
 
 def main() -> None:
@@ -120,7 +77,7 @@ def main() -> None:
             for png in d.glob("learning_curve*.png"):
                 shutil.copy(png, out / f"{args.task}_{method}_{png.name}")
             t1 = time.perf_counter()
-            att, clean = learned_attack(task_cfg, d, cfg.seeds, ALPHA_TRAIN, args)
+            att, clean = learned_attack(task_cfg, d, ALPHA_TRAIN, args)
             s["undisturbed_same_episodes"] = {"per_seed": clean.tolist(), "mean": float(clean.mean()),
                                               "std": float(clean.std())}
             s["learned_alpha_train"] = {"per_seed_per_adv": att.round(4).tolist(),

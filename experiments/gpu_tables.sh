@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The paper tables on one GPU in two device calls, several processes side by side (XLA compiles on the CPU while
+# the other processes keep the GPU busy; memory is not preallocated, so the processes share it).
+#
+#   experiments/gpu_tables.sh train OUT              # → OUT/runs (policies, summaries), OUT/logs
+#   RUNS=.runs experiments/gpu_tables.sh evaluate OUT # → OUT/parts/<task>_<method>.json, OUT/logs
+#   then, on any machine: python experiments/paper_tables.py table --task hover --runs RUNS --parts OUT/parts
+#
+# Knobs (environment): TASKS ("hover gate"), CONTROLLER (parity), SEEDS (10), STEPS (2e7), ADAPT (3e6),
+# ADV_ITERS (40), LIMIT_S (per-process timeout, 580), DEADLINE_S (train: start no method after, 330).
+set -u
+stage=$1 out=$2
+tasks=${TASKS:-"hover gate"}
+ctrl=${CONTROLLER:-parity}
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+common=(--controller "$ctrl" --seeds "${SEEDS:-10}" --steps "${STEPS:-2e7}" --adapt-steps "${ADAPT:-3e6}"
+        --adv-iters "${ADV_ITERS:-40}")
+mkdir -p "$out/logs"
+pids=()
+for t in $tasks; do
+  if [ "$stage" = train ]; then
+    for g in ppo,rarl,rolah reforma reforma-n; do
+      timeout "${LIMIT_S:-580}" python experiments/paper_tables.py train --task "$t" --methods "$g" "${common[@]}" \
+        --keep "$out/runs" --deadline-s "${DEADLINE_S:-330}" > "$out/logs/train_${ctrl}_${t}_${g//,/_}.log" 2>&1 &
+      pids+=($!)
+    done
+  else
+    for m in ppo rarl rolah reforma reforma-n; do
+      timeout "${LIMIT_S:-580}" python experiments/paper_tables.py evaluate --task "$t" --methods "$m" "${common[@]}" \
+        --runs "${RUNS:-$out/runs}" --part "$out/parts/${ctrl}_${t}_${m}.json" \
+        > "$out/logs/eval_${ctrl}_${t}_${m}.log" 2>&1 &
+      pids+=($!)
+    done
+  fi
+done
+rc=0
+for p in "${pids[@]}"; do wait "$p" || rc=$?; done
+nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv 2>/dev/null
+tail -n 3 "$out"/logs/*.log
+exit $rc

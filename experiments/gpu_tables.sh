@@ -4,10 +4,12 @@
 #
 #   experiments/gpu_tables.sh train OUT              # → OUT/runs (policies, summaries), OUT/logs
 #   RUNS=.runs experiments/gpu_tables.sh evaluate OUT # → OUT/parts/<task>_<method>.json, OUT/logs
+#   experiments/gpu_tables.sh both OUT              # train and evaluate, one process chain per method
 #   then, on any machine: python experiments/paper_tables.py table --task hover --runs RUNS --parts OUT/parts
 #
 # Knobs (environment): TASKS ("hover gate"), CONTROLLER (parity), SEEDS (10), STEPS (2e7), ADAPT (3e6),
-# ADV_ITERS (40), LIMIT_S (per-process timeout, 580), DEADLINE_S (train: start no method after, 330).
+# ADV_ITERS (40), LIMIT_S (wall limit of the whole script, 580: evaluation is stopped with SIGTERM there and keeps
+# the conditions it finished), DEADLINE_S (train: start no method after, 330).
 set -u
 stage=$1 out=$2
 tasks=${TASKS:-"hover gate"}
@@ -16,17 +18,28 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 common=(--controller "$ctrl" --seeds "${SEEDS:-10}" --steps "${STEPS:-2e7}" --adapt-steps "${ADAPT:-3e6}"
         --adv-iters "${ADV_ITERS:-40}")
 mkdir -p "$out/logs"
+end=$(( $(date +%s) + ${LIMIT_S:-580} ))
+left() { echo $(( end - $(date +%s) )); }
 pids=()
 for t in $tasks; do
   if [ "$stage" = train ]; then
     for g in ppo,rarl,rolah reforma reforma-n; do
-      timeout "${LIMIT_S:-580}" python experiments/paper_tables.py train --task "$t" --methods "$g" "${common[@]}" \
+      timeout -s TERM -k 20 "$(left)" python experiments/paper_tables.py train --task "$t" --methods "$g" "${common[@]}" \
         --keep "$out/runs" --deadline-s "${DEADLINE_S:-330}" > "$out/logs/train_${ctrl}_${t}_${g//,/_}.log" 2>&1 &
+      pids+=($!)
+    done
+  elif [ "$stage" = both ]; then  # one process chain per method: train, then evaluate until the deadline
+    for m in ppo rarl rolah reforma reforma-n; do
+      ( timeout -s TERM -k 20 "$(left)" python experiments/paper_tables.py train --task "$t" --methods "$m" \
+          "${common[@]}" --keep "$out/runs" &&
+        timeout -s TERM -k 20 "$(left)" python experiments/paper_tables.py evaluate --task "$t" --methods "$m" \
+          "${common[@]}" --runs "$out/runs" --part "$out/parts/${ctrl}_${t}_${m}.json"
+      ) > "$out/logs/both_${ctrl}_${t}_${m}.log" 2>&1 &
       pids+=($!)
     done
   else
     for m in ppo rarl rolah reforma reforma-n; do
-      timeout "${LIMIT_S:-580}" python experiments/paper_tables.py evaluate --task "$t" --methods "$m" "${common[@]}" \
+      timeout -s TERM -k 20 "$(left)" python experiments/paper_tables.py evaluate --task "$t" --methods "$m" "${common[@]}" \
         --runs "${RUNS:-$out/runs}" --part "$out/parts/${ctrl}_${t}_${m}.json" \
         > "$out/logs/eval_${ctrl}_${t}_${m}.log" 2>&1 &
       pids+=($!)

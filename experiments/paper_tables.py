@@ -9,7 +9,8 @@ Or in stages, so one GPU session can run several processes side by side and a la
 trained policies (what the committed tables did; see their `commands`):
 
     python experiments/paper_tables.py train --task hover --methods ppo,rarl,rolah --keep $OUT/runs
-    python experiments/paper_tables.py evaluate --task hover --runs $OUT/runs --methods ppo --part $OUT/parts/hover_ppo.json
+    python experiments/paper_tables.py evaluate --task hover --runs $OUT/runs --methods ppo \
+        --part $OUT/parts/hover_ppo.json
     python experiments/paper_tables.py table --task hover --runs runs --parts parts --out experiments/results
 
 `train` keeps of each run what evaluation and the record need (config, summary, exported policies, curves and, for
@@ -24,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import signal
 import sys
 import time
 from itertools import combinations
@@ -195,7 +197,7 @@ def header(name: str, res: dict[str, Any]) -> str:
     lines = [f"# {name}", "",
              f"{tr['config']['seeds']} seeds per method (vmapped), {cfg['total_steps']:,} env steps per seed"
              + (f" (REFORMA / REFORMA-n: + {refs[0]['config']['adapt_steps']:,} in phase 2)" if refs else "")
-             + f", preset `{cfg['num_envs']}` envs × {cfg['unroll']} steps per iteration; {res['episodes']} "
+             + f", {cfg['num_envs']} envs × {cfg['unroll']} steps per iteration; {res['episodes']} "
                f"evaluation episodes (common random numbers, seed {res['eval_seed']}); learned adversary: strongest "
                f"of {b['seeds']} fresh adversaries, {b['env_steps_per_adversary']:,} env steps each. "
                f"α_train = {res['alpha_train']}. Devices: {', '.join(devices)}.", "",
@@ -224,6 +226,10 @@ def significance_md(res: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("stage", choices=("all", "train", "evaluate", "table"))
@@ -246,6 +252,7 @@ def main() -> None:
     ap.add_argument("--deadline-s", type=float, default=float("inf"), help="train: start no method past this time")
     ap.add_argument("--out", default="experiments/results")
     args = ap.parse_args()
+    signal.signal(signal.SIGTERM, _interrupt)  # `timeout`: keep what finished (a part marks itself interrupted)
     work = Path(args.work)
     runs = Path(args.runs or args.keep or work)
     if args.stage in ("all", "train"):

@@ -111,14 +111,16 @@ def _programs(task_cfg: tasks.TaskConfig, history_len: int, episodes: int, seed:
 
 def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
                       fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
-                      budget: AttackBudget = AttackBudget(), log=print) -> dict[str, list[float]]:
+                      budget: AttackBudget = AttackBudget(), log=print,
+                      out: dict[str, list[float]] | None = None) -> dict[str, list[float]]:
     """{condition: mean normalized return per policy seed} for stacked `policies` [S].
 
     The env is the task with α from each condition (not a training range) and the history the policy reads;
-    neither changes the episodes' draws, so every method sees the same drones, starts and noise."""
+    neither changes the episodes' draws, so every method sees the same drones, starts and noise. Results go into
+    `out` as each condition finishes (pass a dict to keep them if the evaluation is interrupted)."""
     clean, strongest = _programs(task_cfg, policies.history_len, episodes, seed, budget)
     n_seeds = jax.tree.leaves(policies)[0].shape[0]
-    out: dict[str, list[float]] = {}
+    out = {} if out is None else out
     for name in fixed:
         out[name] = np.asarray(clean(policies, tasks.Disturbance.parse(name))).tolist()
     if learned:
@@ -172,30 +174,41 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
                            "eval_seed": seed, "alpha_train": alpha_train, "learned_alphas": dict(conds),
                            "attack_budget": {**dataclasses.asdict(budget), "env_steps_per_adversary": budget.env_steps},
                            "runs": []}
+    # α_train first, then the other multiples, then the paper's literal α: an interrupted run keeps the main rows
+    order = [conds[i] for i in (1, 0, 2) if i < len(conds)] + conds[3:]
     for run_dir, cfg, policies in loaded:
         t0 = time.perf_counter()
         task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
         log(f"{run_dir}: {cfg.method}, {jax.tree.leaves(policies)[0].shape[0]} seed(s)")
-        per = evaluate_policies(task_cfg, policies, episodes=episodes, seed=seed, learned=conds, budget=budget,
-                                log=log)
-        out["runs"].append({"run_dir": str(run_dir), "method": cfg.method, "seeds": len(per["none"]),
-                            **summarize(per, learned_main),
-                            "per_adversary": {k: v for k, v in per.items() if k.endswith(":per_adversary")},
-                            "seconds": time.perf_counter() - t0})
+        per: dict[str, list[float]] = {}
+        try:
+            evaluate_policies(task_cfg, policies, episodes=episodes, seed=seed, learned=order, budget=budget,
+                              log=log, out=per)
+        except KeyboardInterrupt:  # keep the conditions that finished; say so
+            out["interrupted"] = True
+            log(f"interrupted: {run_dir} keeps {len([k for k in per if ':' not in k])} condition(s)")
+        if per:
+            out["runs"].append({"run_dir": str(run_dir), "method": cfg.method,
+                                "seeds": jax.tree.leaves(policies)[0].shape[0], **summarize(per, learned_main),
+                                "per_adversary": {k: v for k, v in per.items() if k.endswith(":per_adversary")},
+                                "seconds": time.perf_counter() - t0, "complete": not out.get("interrupted")})
+        if out.get("interrupted"):
+            break
     return out
 
 
 def markdown(res: dict[str, Any], paper: dict[str, dict[str, float]] | None = None) -> str:
     """The paper's layout: a row per method; per-condition means, category mean ± std across seeds, overall."""
-    names = [n for n in ("none", *CATEGORIES["noise"], *CATEGORIES["random"]) if n in res["runs"][0]["conditions"]]
-    learned = [n for n in res["learned_alphas"] if n in res["runs"][0]["conditions"]]
+    have = set().union(*(r["conditions"] for r in res["runs"]))
+    names = [n for n in ("none", *CATEGORIES["noise"], *CATEGORIES["random"]) if n in have]
+    learned = [n for n in res["learned_alphas"] if n in have]
     keys = [*names, *learned, "noise", "random", "learned", "overall"]
     head = ["method", *names, *[f"{n} (α={res['learned_alphas'][n]:g})" for n in learned], "noise", "random",
             "learned", "overall"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in res["runs"]:
         c, cat = r["conditions"], r["categories"]
-        cells = [r["method"]] + [f"{c[n]['mean']:.3f}" for n in names + learned]
+        cells = [r["method"]] + [f"{c[n]['mean']:.3f}" if n in c else "–" for n in names + learned]
         cells += [f"{cat[k]['mean']:.3f} ± {cat[k]['std']:.3f}" if k in cat else "–"
                   for k in ("noise", "random", "learned", "overall")]
         lines.append("| " + " | ".join(cells) + " |")
@@ -211,13 +224,15 @@ def plot_bars(res: dict[str, Any], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    conds = [n for n in res["runs"][0]["conditions"]]
+    have = set().union(*(r["conditions"] for r in res["runs"]))
+    conds = [n for n in (*FIXED, *res["learned_alphas"]) if n in have]
     fig, ax = plt.subplots(figsize=(max(8, 0.9 * len(conds) * max(1, len(res["runs"])) / 2), 4))
     width = 0.8 / len(res["runs"])
     for i, r in enumerate(res["runs"]):
         x = np.arange(len(conds)) + i * width
-        ax.bar(x, [r["conditions"][n]["mean"] for n in conds], width, yerr=[r["conditions"][n]["std"] for n in conds],
-               label=r["method"], capsize=2)
+        c = r["conditions"]
+        ax.bar(x, [c[n]["mean"] if n in c else np.nan for n in conds], width,
+               yerr=[c[n]["std"] if n in c else 0.0 for n in conds], label=r["method"], capsize=2)
     ax.set_xticks(np.arange(len(conds)) + 0.4 - width / 2, conds, rotation=45, ha="right")
     ax.set_ylabel("normalized return")
     ax.set_ylim(0, 1)

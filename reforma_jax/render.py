@@ -64,7 +64,8 @@ class RenderError(RuntimeError):
 
 
 # --- the OpenGL backend ----------------------------------------------------------------------------------------
-_INSTALL_HINT = ("EGL needs libEGL (Debian/Ubuntu: libegl1; with an NVIDIA GPU the driver's libEGL_nvidia, "
+_INSTALL_HINT = ("Both need PyOpenGL (pip install pyopengl, a dependency of mujoco). EGL needs libEGL "
+                 "(Debian/Ubuntu: libegl1; with an NVIDIA GPU the driver's libEGL_nvidia, "
                  "without one Mesa's libegl-mesa0); OSMesa needs libosmesa6. Then set MUJOCO_GL=egl or "
                  "MUJOCO_GL=osmesa (MUJOCO_GL=glfw needs a display).")
 

@@ -217,27 +217,29 @@ def make_adapt(cfg: TrainConfig) -> Trainer:
 def trace_latents(cfg: TrainConfig, carry: AdaptCarry, keys: jax.Array, alpha: jax.Array | None = None,
                   steps: int | None = None) -> dict[str, jax.Array]:
     """Deterministic episodes of the deployed policy (acting with ẑ) attacked by the run's worst adversary at each
-    episode's α (or `alpha` [steps] per step: a schedule), one seed: z_t [T, N, 8] (what μ would say, from e_t),
-    ẑ_t [T, N, 8], α [T, N] and alive [T, N] (before the first termination). For the phase-2 MSE on held-out
-    episodes, ẑ's read-out of α, and the latent plots of Fig. 4."""
+    episode's α (or `alpha` [steps] per episode step: a schedule, which e_t and hence z follow), one seed: z_t
+    [T, N, 8] (what μ would say, from e_t), ẑ_t [T, N, 8], α [T, N] and alive [T, N] (before the first
+    termination). For the phase-2 MSE on held-out episodes and ẑ's read-out of α (reforma_jax/latent.py flies
+    the exported policy for Fig. 4)."""
     env = tasks.Env(cfg.task_config(history=True))
-    T = steps or env.cfg.max_steps
+    sched = None if alpha is None else jnp.asarray(alpha, jnp.float32)
+    T = steps or (env.cfg.max_steps if sched is None else sched.shape[0])
     prot, rho = carry.protagonist, carry.adapt.rho
     worst = index(carry.attackers, 0)
-    sched = jnp.full((T,), jnp.nan) if alpha is None else jnp.asarray(alpha, jnp.float32)
 
-    def body(c, a_t):
+    def body(c, _):
         s, alive = c
         z = rma.factor_latent(prot, s.obs, rma.side_input(s.priv, s.prev_state, s.last_ap))
         z_hat = rma.adapted_latent(prot, rho, rollout.obs_window(s), cfg.method)
-        a_alpha = jnp.where(jnp.isnan(a_t), s.alpha, a_t)
-        s2 = jax.vmap(lambda st, a, aa, al: env.step(st, a, aa, al))(
+        s2 = jax.vmap(lambda st, a, aa: env.step(st, a, aa, sched))(
             s, networks.deterministic_action(prot, s.obs, z_hat),
-            networks.deterministic_action(worst, s.obs[:, :tasks.STATE_DIM]), a_alpha)
-        return (s2, alive & ~s2.done), {"z": z, "z_hat": z_hat, "alpha": a_alpha, "alive": alive}
+            networks.deterministic_action(worst, s.obs[:, :tasks.STATE_DIM]))
+        return (s2, alive & ~s2.done), {"z": z, "z_hat": z_hat, "alpha": s.alpha, "alive": alive}
 
     s0 = jax.vmap(env.reset)(keys)
-    _, out = jax.lax.scan(body, (s0, jnp.ones(keys.shape[0], bool)), sched)
+    if sched is not None:
+        s0 = jax.vmap(lambda st: env.with_alpha(st, sched[0]))(s0)
+    _, out = jax.lax.scan(body, (s0, jnp.ones(keys.shape[0], bool)), None, length=T)
     return out
 
 

@@ -62,7 +62,8 @@ def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array,
     adv: optional stacked adversaries [k] (B divisible by k); adversary j attacks envs j·B/k … (j+1)·B/k − 1
     through NR-MDP mixing with each episode's α (paper eq. 2). Adversaries see s_t only and get −r (zero-sum).
     frozen_act: instead of `params`, a frozen deterministic protagonist as deployed (a policy under attack);
-    it yields no protagonist transitions. alpha: override every episode's α (default: the α drawn at reset).
+    it yields no protagonist transitions. alpha: override every episode's α (default: the α drawn at reset); a [T]
+    array is a per-episode-step schedule (`tasks.alpha_at`, `Env.step`).
 
     Returns the new states, the protagonist's [T, B] `Transition` (next_value from the pre-reset observation,
     so time limits are bootstrapped; None with `frozen_act`), the adversaries' [k, T, B/k] `Transition` (None
@@ -115,7 +116,7 @@ def episode_returns(env: Env, act: Act, keys: jax.Array, disturbance: Disturbanc
     The episodes are a pure function of `keys` (drones, starts and disturbance noise), so passing the same keys
     evaluates every policy on the same episodes (common random numbers). Rewards after the first termination
     count as 0 (the env auto-resets; those steps are masked). `adversary(s_t [N, 16]) → a^a [N, 4]` attacks
-    with `alpha` (default: each episode's α).
+    with `alpha` (default: each episode's α; a [T] array is a per-step schedule, see `Env.step`).
     """
     T = env.cfg.max_steps
     states = jax.vmap(env.reset)(keys)

@@ -6,7 +6,7 @@ import dataclasses
 
 from reforma_jax.sim.params import Ranges
 from reforma_jax.sim.quadrotor import SimConfig
-from reforma_jax.tasks.base import ACT_DIM, OBS_DIM, STATE_DIM, Env, EnvState, TaskConfig
+from reforma_jax.tasks.base import ACT_DIM, OBS_DIM, STATE_DIM, Env, EnvState, TaskConfig, alpha_at
 from reforma_jax.tasks.disturbances import Disturbance
 
 TASKS: dict[str, TaskConfig] = {
@@ -47,4 +47,4 @@ def make(name: str, **overrides) -> Env:
 
 
 __all__ = ["ACT_DIM", "OBS_DIM", "STATE_DIM", "TASKS", "Disturbance", "Env", "EnvState", "Ranges", "SimConfig",
-           "TaskConfig", "make", "task_config"]
+           "TaskConfig", "alpha_at", "make", "task_config"]

@@ -98,6 +98,17 @@ class EnvState:
         return self.terminated | self.truncated
 
 
+def alpha_at(alpha: jax.Array, t: jax.Array) -> jax.Array:
+    """α at episode step t: `alpha` itself if it is a scalar, or a schedule [T] indexed by the episode's step
+    counter t (held at its last entry past T): e.g. a staircase that steps α up every 200 steps."""
+    alpha = jnp.asarray(alpha, jnp.float32)
+    if alpha.ndim == 0:
+        return alpha
+    if alpha.ndim != 1:
+        raise ValueError(f"alpha must be a scalar or a per-step schedule [T], got shape {alpha.shape}")
+    return alpha[jnp.clip(t, 0, alpha.shape[0] - 1)]
+
+
 def state_vector(kin: Q.Kinematics) -> jax.Array:
     """s_t ∈ R^16 of the paper (§IV-A)."""
     return jnp.concatenate([kin.pos, kin.quat, kin.rpy, kin.vel, kin.ang_vel]).astype(jnp.float32)
@@ -139,6 +150,12 @@ class Env:
                                Hist.entry(obs, zero4)),
         )
 
+    def with_alpha(self, state: EnvState, alpha: jax.Array) -> EnvState:
+        """The state with adversary strength `alpha`, and e_t's α entry to match (what μ and the critics read)."""
+        alpha = jnp.asarray(alpha, jnp.float32)
+        return state.replace(alpha=alpha, priv=P.privileged_vector(state.params, alpha, self.cfg.ranges,
+                                                                   self.cfg.alpha_norm))
+
     # --- step -------------------------------------------------------------------------------------------
     def step(
         self, state: EnvState, action: jax.Array, adv_action: jax.Array | None = None,
@@ -147,6 +164,10 @@ class Env:
         """One policy step with the protagonist action a^p ∈ [−1, 1]^4.
 
         adv_action: the adversary's a^a (mixed with α by eq. 2; α = `alpha` or, if None, the episode's α).
+        alpha: a scalar overrides the episode's α (e_t keeps the drawn one); a schedule [T] gives α_t =
+          alpha[t] at episode step t (`alpha_at`), and the returned state's `alpha` and e_t follow it (the next
+          step's α_{t+1}, also after an auto-reset), so e_t tells μ the α that acts. Apply `with_alpha(state,
+          alpha[0])` after `reset` for e_0 as well.
         disturbance: an evaluation disturbance applied to a^p before mixing (none by default).
         """
         cfg = self.cfg
@@ -154,7 +175,7 @@ class Env:
         a_p = jnp.asarray(action, jnp.float32)
         a_exec = a_p if disturbance is None else D.disturb(a_p, disturbance, k_dist)
         if adv_action is not None:
-            a_exec = D.nr_mdp_mix(a_exec, adv_action, state.alpha if alpha is None else alpha)
+            a_exec = D.nr_mdp_mix(a_exec, adv_action, state.alpha if alpha is None else alpha_at(alpha, state.t))
 
         prev_pos = state.data.qpos[:3]
         mx = Q.with_params(self.mx, state.params)
@@ -192,5 +213,7 @@ class Env:
         # to index t mod H of the old buffer, and after a reset (t = 0) `history.window` masks the stale rest.
         out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh.replace(history=None),
                            stepped.replace(history=None))
+        if alpha is not None and jnp.ndim(alpha) == 1:  # a schedule: the next step's α, in e_t too
+            out = self.with_alpha(out, alpha_at(alpha, out.t))
         return out.replace(history=Hist.write(state.history, out.t, Hist.entry(out.obs, out.last_ap)))
 

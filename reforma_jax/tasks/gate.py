@@ -32,7 +32,8 @@ class GateGeometry:
 
 @functools.cache
 def gate_geometry() -> GateGeometry:
-    """Read the gate from the MJCF (axis-aligned boxes only: anything else is a clear error)."""
+    """Read the gate from the MJCF (axis-aligned boxes only: anything else is a clear error); cached, and built
+    eagerly even inside a trace (e.g. `jax.eval_shape` of a trainer's init), so the cache never holds tracers."""
     m = Q.load_mj_model()
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
@@ -51,7 +52,9 @@ def gate_geometry() -> GateGeometry:
         lo.append(d.geom_xpos[g] - m.geom_size[g])
         hi.append(d.geom_xpos[g] + m.geom_size[g])
     f = lambda x: jnp.asarray(np.asarray(x), jnp.float32)  # noqa: E731
-    return GateGeometry(plane_y=f(c[1]), opening_lo=f(c - h), opening_hi=f(c + h), frame_lo=f(lo), frame_hi=f(hi))
+    with jax.ensure_compile_time_eval():  # concrete even when first asked for inside a trace: the cache keeps it
+        return GateGeometry(plane_y=f(c[1]), opening_lo=f(c - h), opening_hi=f(c + h), frame_lo=f(lo),
+                            frame_hi=f(hi))
 
 
 def sphere_hits_boxes(p: jax.Array, radius: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:

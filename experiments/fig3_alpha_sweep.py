@@ -18,18 +18,17 @@ tasks of an earlier result (same settings), so a second call can add the other t
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import shutil
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from reforma_jax import evaluate, train
-from reforma_jax.config import ALPHA_TRAIN, TrainConfig, build_config
+from reforma_jax import evaluate
+from reforma_jax.config import ALPHA_TRAIN, TrainConfig
 from reforma_jax.runlog import versions
+
+import common
 
 MULTIPLES = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)  # × α_train: 0 … 0.6 for α_train = 0.4
 TRAIN_RANGE = 1.2  # REFORMA draws α ~ U[0, 1.2 α_train]
@@ -67,43 +66,27 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _train(args, task: str, method: str) -> tuple[Path, dict]:
-    over = {"task": task, "method": method, "seeds": args.seeds, "total_steps": int(args.steps),
-            "adapt_steps": int(args.adapt_steps), "controller": args.controller}
-    if args.preset == "tiny":
-        over["task.episode_s"] = 1.0  # short episodes: the herd's scoring is sequential
-    cfg = build_config(args.preset, over)
+    cfg = common.method_config(args.preset, task, method, seeds=args.seeds, steps=args.steps,
+                               adapt_steps=args.adapt_steps, controller=args.controller)
     d = Path(args.work) / f"{task}_{method}"
-    shutil.rmtree(d, ignore_errors=True)
-    s = train.run(cfg, d, progress=False)
-    print(f"trained {task}/{method}: {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} "
-          f"({s['wall_s']:.0f} s)", flush=True)
-    return d, {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {"config": cfg.to_dict()}
+    return d, common.train_fresh(cfg, d)
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = parser()
-    args = ap.parse_args(argv)
-    for k, v in DEFAULTS[args.preset].items():
-        if getattr(args, k, None) is None:
-            setattr(args, k, v)
+    args, out = common.parse(ap, argv, DEFAULTS)
     t0 = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     d = DEFAULTS[args.preset]
-    budget = evaluate.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs,
-                                   unroll=d["adv_unroll"], minibatches=d["adv_minibatches"])
+    budget = common.attack_budget(args, d)
     multiples = [float(x) for x in args.alphas.split(",")]
     alphas = [round(m * ALPHA_TRAIN, 6) for m in multiples]
     settings = {"alphas": alphas, "alpha_train": ALPHA_TRAIN, "train_range": [0.0, TRAIN_RANGE * ALPHA_TRAIN],
                 "episodes": args.episodes, "eval_seed": args.eval_seed,
-                "attack_budget": {**dataclasses.asdict(budget), "env_steps_per_adversary": budget.env_steps}}
-    res = {"figure": "fig3", "command": " ".join([Path(sys.executable).name, *(sys.argv if argv is None else
-                                                                                   ["fig3_alpha_sweep.py", *argv])]),
-           "versions": versions(), "settings": settings, "tasks": {}, "skipped": []}
-    if args.previous and Path(args.previous).is_file():
-        prev = json.loads(Path(args.previous).read_text())
-        if prev.get("settings") != settings:
-            ap.error(f"--previous {args.previous} was made with other settings: {prev.get('settings')}")
+                "attack_budget": common.budget_dict(budget)}
+    res = {"figure": "fig3", "command": common.command(argv, "fig3_alpha_sweep.py"), "versions": versions(),
+           "settings": settings, "tasks": {}, "skipped": []}
+    prev = common.load_previous(ap, args.previous, settings)
+    if prev:
         res["tasks"].update(prev["tasks"])
         print(f"keeping task(s) {sorted(prev['tasks'])} from {args.previous}", flush=True)
     # {task: [(method, run_dir, training summary or None)]}

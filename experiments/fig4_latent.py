@@ -21,16 +21,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from reforma_jax import latent, tasks, train
-from reforma_jax.config import ALPHA_TRAIN, build_config
+from reforma_jax import latent, tasks
+from reforma_jax.config import ALPHA_TRAIN
 from reforma_jax.runlog import versions
+
+import common
 
 # Knob defaults per preset (gpu: one H100 in a few minutes; tiny: a CPU smoke run).
 DEFAULTS = {
@@ -73,30 +73,18 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = parser()
-    args = ap.parse_args(argv)
-    for k, v in DEFAULTS[args.preset].items():
-        if getattr(args, k, None) is None:
-            setattr(args, k, v)
+    args, out = common.parse(ap, argv, DEFAULTS)
     t0 = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     levels = [float(x) for x in args.levels.split(",")]
     T = args.episode_steps or len(levels) * args.every
     stairs = latent.staircase(np.float32(levels) * ALPHA_TRAIN, args.every)
     schedule = stairs[np.minimum(np.arange(T), len(stairs) - 1)]  # the last level holds past the staircase
     training = None
     if args.run is None:
-        over = {"task": args.task, "method": args.method, "seeds": args.seeds, "total_steps": int(args.steps),
-                "adapt_steps": int(args.adapt_steps), "controller": args.controller}
-        if args.preset == "tiny":
-            over["task.episode_s"] = 1.0  # short training episodes: the herd's scoring is sequential
-        cfg = build_config(args.preset, over)
+        cfg = common.method_config(args.preset, args.task, args.method, seeds=args.seeds, steps=args.steps,
+                                   adapt_steps=args.adapt_steps, controller=args.controller)
         run_dir = Path(args.work) / f"{args.task}_{args.method}"
-        shutil.rmtree(run_dir, ignore_errors=True)
-        s = train.run(cfg, run_dir, progress=False)
-        training = {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {"config": cfg.to_dict()}
-        print(f"trained {args.method} on {args.task}: {s['normalized_return_mean']:.3f} ({s['wall_s']:.0f} s)",
-              flush=True)
+        training = common.train_fresh(cfg, run_dir)
     else:
         run_dir = Path(args.run)
     cfg, carry = latent.load_phase2(run_dir)
@@ -118,8 +106,8 @@ def main(argv: list[str] | None = None) -> dict:
     t1 = time.perf_counter()
     data = latent.figure4_data(env, policy, adversary, schedule, prot=prot, stair_episodes=args.stair_episodes,
                                calib_episodes=args.calib_episodes, seed=args.seed)
-    res = {"figure": "fig4", "command": " ".join([Path(sys.executable).name, *sys.argv]) if argv is None
-           else "fig4_latent.main(" + " ".join(argv) + ")", "versions": versions(), "args": vars(args),
+    res = {"figure": "fig4", "command": common.command(argv, "fig4_latent.py"), "versions": versions(),
+           "args": vars(args),
            "task": cfg.task, "method": cfg.method, "controller": cfg.controller, "run_dir": str(run_dir),
            "seed_index": args.seed_index, "alpha_train": ALPHA_TRAIN, "levels_x_alpha_train": levels,
            "every": args.every, "adversary": adv_info, "training": training, "trace_s": time.perf_counter() - t1,

@@ -35,10 +35,11 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from reforma_jax import evaluate, train
-from reforma_jax.config import build_config
+from reforma_jax import evaluate
 from reforma_jax.latent import latent_diagnostics
 from reforma_jax.runlog import versions
+
+import common
 
 METHODS = ("ppo", "rarl", "rolah", "reforma", "reforma-n")
 # The paper's Tables II and III (conditions named as in reforma_jax.evaluate; learned rows at its literal α).
@@ -90,24 +91,16 @@ def train_methods(args, keep: Path) -> None:
         if time.perf_counter() - t0 > args.deadline_s:
             print(f"skipping {method}: past --deadline-s {args.deadline_s:g}", flush=True)
             continue
-        over = {"task": args.task, "method": method, "seeds": args.seeds, "total_steps": int(args.steps),
-                "controller": args.controller}
-        if method.startswith("reforma"):
-            over["adapt_steps"] = int(args.adapt_steps)
-        cfg = build_config(args.preset, over)
+        cfg = common.method_config(args.preset, args.task, method, seeds=args.seeds, steps=args.steps,
+                                   adapt_steps=args.adapt_steps, controller=args.controller)
         d = Path(args.work) / f"{name}_{method}"
-        shutil.rmtree(d, ignore_errors=True)
-        s = train.run(cfg, d, progress=False)
+        common.train_fresh(cfg, d, f"{name}/{method}")
         (d / "train_command.txt").write_text(_command() + "\n")
-        msg = ""
         if cfg.is_reforma:
             lat = latent_diagnostics(cfg, d)
             (d / "latent.json").write_text(json.dumps(lat, indent=2))
-            msg = (f"; phase-2 MSE {lat['mse_mean']:.3f} (var z {lat['z_var_mean']:.2f}), Spearman(α, ẑ) "
-                   f"{lat['spearman_mean']:.2f} (z: {lat['spearman_privileged_z_mean']:.2f})")
-        print(f"trained {name}/{method}: {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} "
-              f"(wall {s['wall_s']:.0f} s, train {s['train_s']:.0f} s, compile {s['compile_s']:.0f} s){msg}",
-              flush=True)
+            print(f"{name}/{method} phase 2: MSE {lat['mse_mean']:.3f} (var z {lat['z_var_mean']:.2f}), Spearman(α, "
+                  f"ẑ) {lat['spearman_mean']:.2f} (z: {lat['spearman_privileged_z_mean']:.2f})", flush=True)
         if keep.resolve() != Path(args.work).resolve():
             dst = keep / d.name
             shutil.rmtree(dst, ignore_errors=True)

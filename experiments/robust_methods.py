@@ -25,9 +25,11 @@ import jax
 import numpy as np
 
 from reforma_jax import evaluate, tasks, train
-from reforma_jax.config import ALPHA_TRAIN, build_config
+from reforma_jax.config import ALPHA_TRAIN
 from reforma_jax.latent import latent_diagnostics
 from reforma_jax.runlog import versions
+
+import common
 
 
 def learned_attack(task_cfg, run_dir: Path, alpha: float, args) -> tuple[np.ndarray, np.ndarray]:
@@ -65,11 +67,8 @@ def main() -> None:
         if time.perf_counter() - t0 > args.budget_s:
             print(f"skipping {method}: past --budget-s", flush=True)
             continue
-        over = {"task": args.task, "method": method, "seeds": args.seeds, "total_steps": int(args.steps),
-                "controller": args.controller}
-        if method.startswith("reforma"):
-            over["adapt_steps"] = int(args.adapt_steps)
-        cfg = build_config(args.preset, over)
+        cfg = common.method_config(args.preset, args.task, method, seeds=args.seeds, steps=args.steps,
+                                   adapt_steps=args.adapt_steps, controller=args.controller)
         d = Path("/tmp/robust") / f"{args.task}_{method}"
         shutil.rmtree(d, ignore_errors=True)
         try:

@@ -17,16 +17,15 @@ repeated calls fill the table. Writes `table4_hover.{json,md}` to --out and prin
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import shutil
-import sys
 import time
 from pathlib import Path
 
-from reforma_jax import evaluate, train
-from reforma_jax.config import ALPHA_TRAIN, build_config
+from reforma_jax import evaluate
+from reforma_jax.config import ALPHA_TRAIN
 from reforma_jax.runlog import versions
+
+import common
 
 # The paper's Table IV (hover): (m, k share) → (no disturbance, noiseX, learned α = 0.01 = its α_train).
 PAPER = {(5, "10%"): (0.71, 0.59, 0.23), (5, "30%"): (0.73, 0.64, 0.21), (5, "50%"): (0.72, 0.57, 0.18),
@@ -76,30 +75,20 @@ def _reusable(run_dir: Path, cfg) -> bool:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = parser()
-    args = ap.parse_args(argv)
-    for k, v in DEFAULTS[args.preset].items():
-        if getattr(args, k, None) is None:
-            setattr(args, k, v)
+    args, out = common.parse(ap, argv, DEFAULTS)
     t0 = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     d = DEFAULTS[args.preset]
-    budget = evaluate.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs,
-                                   unroll=d["adv_unroll"], minibatches=d["adv_minibatches"])
+    budget = common.attack_budget(args, d)
     settings = {"task": "hover", "controller": args.controller, "preset": args.preset, "seeds": args.seeds,
                 "steps": int(args.steps), "episodes": args.episodes, "eval_seed": args.eval_seed,
-                "alpha_train": ALPHA_TRAIN, "attack_budget": {**dataclasses.asdict(budget), "env_steps_per_adversary":
-                                                              budget.env_steps}}
+                "alpha_train": ALPHA_TRAIN, "attack_budget": common.budget_dict(budget)}
     done: dict[tuple[int, str], dict] = {}
-    if args.previous and Path(args.previous).is_file():
-        prev = json.loads(Path(args.previous).read_text())
-        if prev.get("settings") != settings:
-            ap.error(f"--previous {args.previous} was made with other settings: {prev.get('settings')}")
+    prev = common.load_previous(ap, args.previous, settings)
+    if prev:
         done = {(c["herd_size"], c["worst_k"]): c for c in prev["configs"]}
         print(f"merging {len(done)} configuration(s) from {args.previous}", flush=True)
     grid = [(int(m), k.strip()) for m in args.herd_sizes.split(",") for k in args.worst_k.split(",")]
-    res = {"table": "table4", "command": " ".join([Path(sys.executable).name, *(sys.argv if argv is None else
-                                                                                   ["table4_herd.py", *argv])]),
+    res = {"table": "table4", "command": common.command(argv, "table4_herd.py"),
            "versions": versions(), "settings": settings, "configs": [],
            "paper": [{"herd_size": m, "worst_k": k, **dict(zip(CONDITIONS, v, strict=True))}
                      for (m, k), v in PAPER.items()], "skipped": []}
@@ -112,18 +101,15 @@ def main(argv: list[str] | None = None) -> dict:
             res["skipped"].append({"herd_size": m, "worst_k": k_spec})
             continue
         t1 = time.perf_counter()
-        over = {"task": "hover", "method": "rolah", "seeds": args.seeds, "total_steps": int(args.steps),
-                "controller": args.controller, "herd_size": m, "worst_k": k_spec}
-        if args.preset == "tiny":
-            over["task.episode_s"] = 1.0  # short episodes: the herd's scoring is sequential
-        cfg = build_config(args.preset, over)
+        cfg = common.method_config(args.preset, "hover", "rolah", seeds=args.seeds, steps=args.steps,
+                                   controller=args.controller, herd_size=m, worst_k=k_spec)
         run_dir = Path(args.runs) / f"hover_rolah_m{m}_k{cfg.worst_k}"
         if _reusable(run_dir, cfg):
             s = json.loads((run_dir / "summary.json").read_text())
+            s = {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {"config": cfg.to_dict()}
             print(f"m = {m}, k = {k_spec} ({cfg.worst_k}): reusing {run_dir}", flush=True)
         else:
-            shutil.rmtree(run_dir, ignore_errors=True)
-            s = train.run(cfg, run_dir, progress=False)
+            s = common.train_fresh(cfg, run_dir, f"ROLAH m = {m}, k = {cfg.worst_k}")
         _, policies = evaluate.load_run(run_dir)
         per = evaluate.evaluate_policies(cfg.task_config(), policies, episodes=args.episodes, seed=args.eval_seed,
                                          fixed=("none", "noiseX"), learned=[("learned1x", ALPHA_TRAIN)],
@@ -133,7 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
             "herd_size": m, "worst_k": k_spec, "k": cfg.worst_k, "num_envs": cfg.num_envs, "run_dir": str(run_dir),
             "conditions": summ["conditions"],
             "per_adversary": {k: v for k, v in per.items() if k.endswith(":per_adversary")},
-            "training": {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {"config": cfg.to_dict()},
+            "training": s,
             "seconds": time.perf_counter() - t1})
         c = summ["conditions"]
         print(f"m = {m}, k = {k_spec} ({cfg.worst_k}): " + ", ".join(f"{n} {c[n]['mean']:.3f}" for n in CONDITIONS)

@@ -187,6 +187,8 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
         except KeyboardInterrupt:  # keep the conditions that finished; say so
             out["interrupted"] = True
             log(f"interrupted: {run_dir} keeps {len([k for k in per if ':' not in k])} condition(s)")
+        rank = {n: i for i, n in enumerate([*FIXED, *(n for n, _ in conds)])}  # the table's order, not the run's
+        per = dict(sorted(per.items(), key=lambda kv: (rank.get(kv[0].split(":")[0], len(rank)), kv[0])))
         if per:
             out["runs"].append({"run_dir": str(run_dir), "method": cfg.method,
                                 "seeds": jax.tree.leaves(policies)[0].shape[0], **summarize(per, learned_main),

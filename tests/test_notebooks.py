@@ -88,11 +88,13 @@ def test_fig4_script_and_both_notebooks(tiny_reforma_run, tmp_path, monkeypatch)
     for p in committed.glob("**/*.json"):
         (results / p.relative_to(committed)).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(p, results / p.relative_to(committed))
+    for p in results.glob("table[23]_*.json"):  # the missing-file path is what this test checks
+        p.unlink()
     for name in ("table4_hover.json", "fig3_alpha_sweep.json"):
         shutil.copy(ROOT / "tests" / "data" / f"tiny_{name}", results / name)
     nb = _execute("results.ipynb", {"REFORMA_RESULTS_DIR": str(results), "REFORMA_NB_OUT": str(out)}, monkeypatch)
     text = _text(nb)
-    assert "note: no table[23]_*.json" in text  # not committed yet: a note, not an error
+    assert "note: no table[23]_*.json" in text  # a missing result is a note, not an error
     assert "| m | k |" in str([c.get("outputs") for c in nb.cells])  # Table IV was redrawn
     assert (out / "fig3_alpha_sweep.png").is_file() and (out / "fig4_latent_gate.png").is_file()
     assert _images(nb) >= 2

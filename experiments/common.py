@@ -1,0 +1,74 @@
+"""What the experiment scripts share: knob defaults per preset, the attack budget, the exact command, merging an
+earlier partial result, and training one method into a fresh run directory."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+from reforma_jax import evaluate, train
+from reforma_jax.config import TrainConfig, build_config
+
+
+def parse(ap: argparse.ArgumentParser, argv: list[str] | None,
+          defaults: dict[str, dict[str, Any]]) -> tuple[argparse.Namespace, Path]:
+    """Parse argv; fill every option left at None from the knob defaults of --preset; create --out."""
+    args = ap.parse_args(argv)
+    for k, v in defaults[args.preset].items():
+        if getattr(args, k, None) is None:
+            setattr(args, k, v)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    return args, out
+
+
+def attack_budget(args: argparse.Namespace, defaults: dict[str, Any]) -> evaluate.AttackBudget:
+    return evaluate.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs,
+                                 unroll=defaults["adv_unroll"], minibatches=defaults["adv_minibatches"])
+
+
+def budget_dict(budget: evaluate.AttackBudget) -> dict[str, Any]:
+    return {**dataclasses.asdict(budget), "env_steps_per_adversary": budget.env_steps}
+
+
+def command(argv: list[str] | None, script: str) -> str:
+    """The command line as run (or as `main(argv)` was called)."""
+    return " ".join([Path(sys.executable).name, *(sys.argv if argv is None else [script, *argv])])
+
+
+def load_previous(ap: argparse.ArgumentParser, path: str | None, settings: dict[str, Any]) -> dict[str, Any] | None:
+    """An earlier (partial) result to merge, refused (a clear parser error) if made with other settings."""
+    if not path or not Path(path).is_file():
+        return None
+    prev = json.loads(Path(path).read_text())
+    if prev.get("settings") != settings:
+        ap.error(f"--previous {path} was made with other settings: {prev.get('settings')}")
+    return prev
+
+
+def method_config(preset: str, task: str, method: str, *, seeds: int, steps: float, adapt_steps: float | None = None,
+                  controller: str = "parity", **extra: Any) -> TrainConfig:
+    """A method's config for an experiment: the phase-2 budget applies to REFORMA(-n) only; on the tiny preset,
+    1-s episodes (the herd's scoring runs whole episodes sequentially)."""
+    over = {"task": task, "method": method, "seeds": seeds, "total_steps": int(steps), "controller": controller,
+            **extra}
+    if method.startswith("reforma") and adapt_steps is not None:
+        over["adapt_steps"] = int(adapt_steps)
+    if preset == "tiny":
+        over.setdefault("task.episode_s", 1.0)
+    return build_config(preset, over)
+
+
+def train_fresh(cfg: TrainConfig, run_dir: Path, label: str = "") -> dict[str, Any]:
+    """Train `cfg` into an emptied `run_dir`; → the summary without per-phase details, plus the config."""
+    shutil.rmtree(run_dir, ignore_errors=True)
+    s = train.run(cfg, run_dir, progress=False)
+    print(f"trained {label or f'{cfg.task}/{cfg.method}'}: {s['normalized_return_mean']:.3f} ± "
+          f"{s['normalized_return_std']:.3f} (wall {s['wall_s']:.0f} s, train {s['train_s']:.0f} s, compile "
+          f"{s['compile_s']:.0f} s)", flush=True)
+    return {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {"config": cfg.to_dict()}

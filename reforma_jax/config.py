@@ -191,9 +191,11 @@ def parse_value(text: str) -> Any:
     return text
 
 
-def build_config(preset: str, overrides: dict[str, Any]) -> TrainConfig:
+def build_config(preset: str, overrides: dict[str, Any], env_shards: int = 1) -> TrainConfig:
     """Preset + overrides → validated TrainConfig. Override keys: TrainConfig fields, PPO fields
-    (`lr`, `ppo.lr`), or task fields (`task.ctrl_hz`, `task.episode_s`, ...). Unknown keys are a ValueError."""
+    (`lr`, `ppo.lr`), or task fields (`task.ctrl_hz`, `task.episode_s`, ...). Unknown keys are a ValueError.
+    `env_shards`: the devices each seed's envs will be split over (reforma_jax/sharding.py); a preset's env count
+    is rounded down to fit them (an explicit `num_envs` is not: the mesh refuses it with a clear error)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     base = dict(PRESETS[preset])
@@ -230,10 +232,12 @@ def build_config(preset: str, overrides: dict[str, Any]) -> TrainConfig:
                 base.setdefault("adapt_steps", preset_adapt_steps)
     base["worst_k"] = parse_worst_k(base.get("worst_k", 0), int(base.get("herd_size", 0)))
     k, mb = base["worst_k"], int(ppo.get("num_minibatches", PPOConfig().num_minibatches))
-    if k > 0 and "num_envs" not in overrides and "num_envs" in base:
-        # A preset's env count that k does not divide is rounded down (each attacker gets an equal group).
+    step = max(k, 1) * int(env_shards)
+    if step > 1 and "num_envs" not in overrides and "num_envs" in base:
+        # A preset's env count that k (and each attacker group the env shards) does not divide is rounded down
+        # (each attacker gets an equal group, split evenly over the devices).
         n = int(base["num_envs"])
-        while n > k and (n % k or (n * int(base.get("unroll", 1))) % mb):
+        while n > step and (n % step or (n * int(base.get("unroll", 1))) % mb):
             n -= 1
         base["num_envs"] = n
     for k in ("actor_hidden", "critic_hidden"):

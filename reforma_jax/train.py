@@ -34,6 +34,7 @@ import numpy as np
 
 from reforma_jax import checkpoint, runlog, tasks
 from reforma_jax import policy as pol
+from reforma_jax import sharding as shd
 from reforma_jax.config import DEFAULT_METHOD, METHODS, PRESETS, TrainConfig, auto_preset, build_config, parse_value
 from reforma_jax.rl import herd, networks, ppo, rma, rollout
 from reforma_jax.runlog import versions
@@ -61,9 +62,12 @@ class Trainer:
     """One training phase's functions of one seed (phase 1: `make_train`, phase 2: `make_adapt`): init → carry
     (eager; phase 1 takes a key, phase 2 the phase-1 carry and a key), init_seeds → carries stacked over seeds, and
     the pure, jittable chunk(carry) → (carry, metrics [iters_per_chunk]) and evaluate(carry, keys) → normalized
-    returns [N] (phase 2: of the deployment policy π(s, ā, ρ(history))); vmap them over seeds."""
+    returns [N] (phase 2: of the deployment policy π(s, ā, ρ(history))); vmap them over seeds (with
+    `spmd_axis_name=sharding.SEEDS` on a mesh of several devices: `_compiled`). `mesh` is the device mesh the
+    programs' sharding constraints refer to (reforma_jax/sharding.py; one device: the 1 × 1 mesh)."""
 
     cfg: TrainConfig
+    mesh: Any
     env: tasks.Env
     init: Any
     init_seeds: Any
@@ -79,9 +83,15 @@ def _episode_metrics(stats: dict[str, jax.Array]) -> dict[str, jax.Array]:
             "episodes": n_done.astype(jnp.float32), "fail_rate": jnp.sum(stats["terminated"]) / jnp.maximum(n_done, 1)}
 
 
+def make_train(cfg: TrainConfig, mesh: Any = None) -> Trainer:
+    """Phase 1's programs for `cfg` on `mesh` (default: the 1-device mesh; memoized: a resumed or repeated run in
+    one process reuses them compiled)."""
+    return _make_train(cfg, shd.single_device_mesh() if mesh is None else mesh)
+
+
 @functools.lru_cache(maxsize=8)
-def make_train(cfg: TrainConfig) -> Trainer:
-    """Phase 1's programs for `cfg` (memoized: a resumed or repeated run in one process reuses them compiled)."""
+def _make_train(cfg: TrainConfig, mesh: Any) -> Trainer:
+    shd.check(cfg, (int(mesh.shape[shd.SEEDS]), shd.env_shards(mesh)))
     env = tasks.Env(cfg.task_config())
     k = cfg.worst_k
     adv_cfg = cfg.ppo.replace(latent_dim=0)  # adversaries see s_t only: no latent
@@ -105,19 +115,24 @@ def make_train(cfg: TrainConfig) -> Trainer:
         """The carries of several seeds stacked on a leading axis (what the vmapped chunk takes)."""
         return stack([init(kk) for kk in keys])
 
+    minibatches = shd.constrainer(mesh, axis=1)  # [num_minibatches, mb_size, ...]: samples over the env devices
+
     def iteration(carry: TrainCarry, _) -> tuple[TrainCarry, dict[str, jax.Array]]:
         key, k_roll, k_upd, k_adv = jax.random.split(carry.key, 4)
         attackers = herd.gather(carry.herd, carry.worst) if cfg.has_herd else None
-        env_state, tr, tr_adv, stats = rollout.collect(env, carry.learner.params, carry.env_state, k_roll,
-                                                       cfg.unroll, None if attackers is None else attackers.params)
+        env_state, tr, tr_adv, stats = rollout.collect(env, carry.learner.params, shd.constrain(mesh, carry.env_state),
+                                                       k_roll, cfg.unroll,
+                                                       None if attackers is None else attackers.params)
+        env_state, tr = shd.constrain(mesh, env_state), shd.constrain(mesh, tr, axis=1)  # [N], [T, N]
         # Protagonist: one PPO update on the pooled data of the k attacked groups (gradient of eq. 3's mean).
-        learner, m = ppo.update(carry.learner, tr, k_upd, cfg.ppo)
+        learner, m = ppo.update(carry.learner, tr, k_upd, cfg.ppo, minibatches)
         m.update(_episode_metrics(stats))
         m["reward"] = jnp.mean(tr.reward)
         carry = carry.replace(learner=learner, env_state=env_state, key=key, iteration=carry.iteration + 1)
         if cfg.has_herd:  # each attacking adversary takes its own PPO update on its own group's data (reward −r)
-            attackers, m_adv = jax.vmap(ppo.update, in_axes=(0, 0, 0, None))(
-                attackers, tr_adv, jax.random.split(k_adv, k), adv_cfg)
+            tr_adv = shd.constrain(mesh, tr_adv, axis=2)  # [k, T, N/k]: each group over the env devices
+            attackers, m_adv = jax.vmap(lambda a, t, kk: ppo.update(a, t, kk, adv_cfg, minibatches))(
+                attackers, tr_adv, jax.random.split(k_adv, k))
             carry = carry.replace(herd=herd.scatter(carry.herd, carry.worst, attackers))
             m.update({f"adv_{n}": jnp.mean(m_adv[n]) for n in ("policy_loss", "value_loss", "entropy", "approx_kl")})
         return carry, m
@@ -125,7 +140,7 @@ def make_train(cfg: TrainConfig) -> Trainer:
     def score(carry: TrainCarry) -> TrainCarry:
         """Re-score all m adversaries on the same deterministic episodes; re-select the worst k."""
         key, k_eps = jax.random.split(carry.key)
-        keys = jax.random.split(k_eps, cfg.score_episodes)  # common random numbers for every adversary
+        keys = shd.constrain(mesh, jax.random.split(k_eps, cfg.score_episodes))  # common random numbers
         act = rollout.training_act(carry.learner.params)
         scores = jax.vmap(lambda p: jnp.mean(rollout.episode_returns(
             env, act, keys, adversary=functools.partial(networks.deterministic_action, p))))(carry.herd.params)
@@ -145,9 +160,9 @@ def make_train(cfg: TrainConfig) -> Trainer:
         return carry, jax.tree.map(lambda x: x.reshape((cfg.iters_per_chunk,) + x.shape[2:]), m)
 
     def evaluate(carry: TrainCarry, keys: jax.Array) -> jax.Array:
-        return rollout.episode_returns(env, rollout.training_act(carry.learner.params), keys)
+        return rollout.episode_returns(env, rollout.training_act(carry.learner.params), shd.constrain(mesh, keys))
 
-    return Trainer(cfg=cfg, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
+    return Trainer(cfg=cfg, mesh=mesh, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
 
 
 # --- phase 2 (REFORMA) ------------------------------------------------------------------------------------------
@@ -167,9 +182,13 @@ def deployment_policy(cfg: TrainConfig, carry: AdaptCarry) -> pol.Policy:
     return pol.Policy(params=carry.protagonist, rho=carry.adapt.rho, variant=cfg.method, history_len=cfg.history_len)
 
 
+def make_adapt(cfg: TrainConfig, mesh: Any = None) -> Trainer:
+    """Phase 2's programs for a REFORMA `cfg` on `mesh` (memoized like `make_train`)."""
+    return _make_adapt(cfg, shd.single_device_mesh() if mesh is None else mesh)
+
+
 @functools.lru_cache(maxsize=8)
-def make_adapt(cfg: TrainConfig) -> Trainer:
-    """Phase 2's programs for a REFORMA `cfg` (memoized like `make_train`)."""
+def _make_adapt(cfg: TrainConfig, mesh: Any) -> Trainer:
     if not cfg.is_reforma:
         raise ValueError(f"phase 2 (the adaptation module) is REFORMA's; method is {cfg.method}")
     env = tasks.Env(cfg.task_config(history=True))
@@ -202,16 +221,18 @@ def make_adapt(cfg: TrainConfig) -> Trainer:
 
     def iteration(c: AdaptCarry, _):
         key, k_steps = jax.random.split(c.key)
-        c, (loss, stats) = jax.lax.scan(env_step, c.replace(key=key), jax.random.split(k_steps, cfg.unroll))
-        return c.replace(iteration=c.iteration + 1), {"mse": jnp.mean(loss), **_episode_metrics(stats)}
+        c = c.replace(key=key, env_state=shd.constrain(mesh, c.env_state))
+        c, (loss, stats) = jax.lax.scan(env_step, c, jax.random.split(k_steps, cfg.unroll))
+        c = c.replace(env_state=shd.constrain(mesh, c.env_state), iteration=c.iteration + 1)
+        return c, {"mse": jnp.mean(loss), **_episode_metrics(stats)}
 
     def chunk(carry: AdaptCarry):
         return jax.lax.scan(iteration, carry, None, length=cfg.iters_per_chunk)
 
     def evaluate(carry: AdaptCarry, keys: jax.Array) -> jax.Array:
-        return rollout.episode_returns(env, pol.act_fn(deployment_policy(cfg, carry)), keys)
+        return rollout.episode_returns(env, pol.act_fn(deployment_policy(cfg, carry)), shd.constrain(mesh, keys))
 
-    return Trainer(cfg=cfg, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
+    return Trainer(cfg=cfg, mesh=mesh, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
 
 
 def trace_latents(cfg: TrainConfig, carry: AdaptCarry, keys: jax.Array, alpha: jax.Array | None = None,
@@ -254,12 +275,21 @@ def _mean(x: np.ndarray) -> float:
 # --- the host loop --------------------------------------------------------------------------------------------
 def _compiled(program: Trainer, carry: Any) -> tuple[Any, Any, float]:
     """The seeds-vmapped chunk compiled for this carry's shapes (once per program and shapes: a resume in the same
-    process neither retraces nor recompiles), the jitted vmapped evaluation, and the compile seconds."""
+    process neither retraces nor recompiles), the jitted vmapped evaluation, and the compile seconds. The carry
+    must be placed on the program's mesh (`sharding.place`); the chunk returns it on the same shardings."""
     key = (jax.tree.structure(carry), tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(carry)))
     t0 = time.perf_counter()
     if key not in program.compiled:
-        chunk = jax.jit(jax.vmap(program.chunk), donate_argnums=0).lower(carry).compile()
-        program.compiled[key] = (chunk, jax.jit(jax.vmap(program.evaluate, in_axes=(0, None))))
+        shardings = shd.carry_shardings(program.mesh, carry)
+        vchunk = jax.vmap(program.chunk, spmd_axis_name=shd.SEEDS)
+
+        def chunk(c):
+            c, m = vchunk(c)
+            return jax.lax.with_sharding_constraint(c, shardings), m
+
+        compiled = jax.jit(chunk, donate_argnums=0).lower(carry).compile()
+        evaluate = jax.jit(jax.vmap(program.evaluate, in_axes=(0, None), spmd_axis_name=shd.SEEDS))
+        program.compiled[key] = (compiled, evaluate)
     return (*program.compiled[key], time.perf_counter() - t0)
 @dataclass
 class _Phase:
@@ -358,11 +388,13 @@ def _restore(ckpt_dir: Path, template: Any, cfg: TrainConfig) -> Any:
 
 
 def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True,
-        tensorboard: bool = False, max_chunks: int | None = None) -> dict[str, Any]:
+        tensorboard: bool = False, max_chunks: int | None = None, devices: int | None = None) -> dict[str, Any]:
     """Train (or continue) the run in `run_dir`; returns the summary. REFORMA runs phase 1, then phase 2; a resume
     continues whichever phase was running. `max_chunks` stops early (for tests: an interrupted run),
-    checkpointing as a Ctrl-C would."""
+    checkpointing as a Ctrl-C would. `devices`: how many local devices share the work (default all; the result
+    does not depend on it beyond float summation order, and a run may resume on another count)."""
     run_dir = Path(run_dir)
+    mesh = shd.make_mesh(cfg, devices)  # validates the count and the divisibility rules before anything is written
     t_start = time.perf_counter()
     seed_keys = seed_keys_for(cfg)
     eval_keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
@@ -379,13 +411,13 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     writer = runlog.tb_writer(run_dir) if tensorboard else None
     kw = dict(progress_bar=progress, writer=writer, max_chunks=max_chunks, t_start=t_start, eval_keys=eval_keys)
 
-    trainer = make_train(cfg)
-    carry = trainer.init_seeds(seed_keys)
+    trainer = make_train(cfg, mesh)
+    carry = shd.place(mesh, trainer.init_seeds(seed_keys))
     in_phase2 = cfg.is_reforma and checkpoint.latest_step(ckpt2) is not None
     summary: dict[str, Any] = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller,
-                               "seeds": cfg.seeds, "eval_episodes": cfg.eval_episodes}
-    if resume:
-        carry = _restore(ckpt1, carry, cfg)
+                               "seeds": cfg.seeds, "eval_episodes": cfg.eval_episodes, "mesh": shd.describe(mesh)}
+    if resume:  # restored onto the template's shardings: a checkpoint of any device count resumes on this mesh
+        carry = shd.place(mesh, _restore(ckpt1, carry, cfg))
     p1 = _Phase("phase1", trainer, cfg.num_chunks, ckpt1, run_dir / "metrics.jsonl", run_dir / "evals.json")
     if not in_phase2:
         carry, s1 = _drive(cfg, p1, carry, run_dir, label="phase 1 env steps/seed" if cfg.is_reforma
@@ -393,10 +425,11 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
         summary["phase1"] = s1
     interrupted = not in_phase2 and summary["phase1"]["interrupted"]
     if cfg.is_reforma and not interrupted:
-        adapter = make_adapt(cfg)
-        carry2 = adapter.init_seeds(carry, jax.vmap(jax.random.fold_in, in_axes=(0, None))(seed_keys, 2))
+        adapter = make_adapt(cfg, mesh)
+        carry2 = shd.place(mesh, adapter.init_seeds(carry, jax.vmap(jax.random.fold_in, in_axes=(0, None))(
+            seed_keys, 2)))
         if in_phase2:
-            carry2 = _restore(ckpt2, carry2, cfg)
+            carry2 = shd.place(mesh, _restore(ckpt2, carry2, cfg))
         p2 = _Phase("phase2", adapter, cfg.adapt_iters // cfg.iters_per_chunk, ckpt2,
                     run_dir / "metrics_phase2.jsonl", run_dir / "evals_phase2.json")
         carry2, s2 = _drive(cfg, p2, carry2, run_dir, label="phase 2 env steps/seed", **kw)
@@ -449,6 +482,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run saved in RUN_DIR")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. --set lr=1e-3 --set unroll=16 --set task.ctrl_hz=30")
+    p.add_argument("--devices", type=int, default=None,
+                   help="local devices (GPUs) to shard the env batch over (default: all); may differ on --resume")
+    p.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first (multi-process launch; see docs/DECISIONS.md)")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars (tensorboardX)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -457,6 +494,8 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.distributed:
+        jax.distributed.initialize()  # cluster auto-detection (SLURM, Open MPI, ...) or JAX_COORDINATOR_ADDRESS etc.
     given = {"method": args.method, "seeds": args.seeds, "seed": args.seed, "num_envs": args.num_envs,
              "controller": args.controller, "herd_size": args.herd_size, "worst_k": args.worst_k,
              "alpha": args.alpha}
@@ -488,16 +527,23 @@ def main(argv: list[str] | None = None) -> int:
             cfg = TrainConfig.from_dict(saved)
         else:
             preset = auto_preset() if args.preset == "auto" else args.preset
-            cfg = build_config(preset, {"method": DEFAULT_METHOD, **overrides})
+            env_shards = shd.mesh_shape(int(overrides.get("seeds", 1)), shd.resolve_devices(args.devices))[1]
+            cfg = build_config(preset, {"method": DEFAULT_METHOD, **overrides}, env_shards=env_shards)
             run_dir = Path(args.out or f"runs/{cfg.task}-{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}")
     except (ValueError, TypeError) as e:
+        parser.error(str(e))
+    try:
+        mesh = shd.make_mesh(cfg, args.devices)
+    except ValueError as e:
         parser.error(str(e))
     print(f"reforma_jax: {cfg.task} / {cfg.method} / {cfg.controller}: {cfg.seeds} seed(s) x {cfg.num_envs} envs, "
           f"{cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,} env steps/seed"
           + (f" + {cfg.adapt_iters * cfg.steps_per_iter:,} in phase 2 (ρ)" if cfg.is_reforma else "") + " on "
-          f"{jax.devices()[0].device_kind} -> {run_dir}", flush=True)
+          f"{mesh.devices.size} x {mesh.devices.flat[0].device_kind} (seed shards x env shards "
+          f"{mesh.shape[shd.SEEDS]} x {mesh.shape[shd.ENVS]}) -> {run_dir}", flush=True)
     try:
-        s = run(cfg, run_dir, resume=bool(args.resume), progress=not args.no_progress, tensorboard=args.tensorboard)
+        s = run(cfg, run_dir, resume=bool(args.resume), progress=not args.no_progress, tensorboard=args.tensorboard,
+                devices=args.devices)
     except checkpoint.CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -74,10 +74,11 @@ def test_adversary_reward_is_exactly_minus_protagonist():
     states = jax.vmap(ENV.reset)(jax.random.split(jax.random.PRNGKey(3), 8))
     _, tr, tr_adv, _ = jax.jit(lambda s: rollout.collect(ENV, prot, s, jax.random.PRNGKey(4), 6, adv))(states)
     assert tr.reward.shape == (6, 8) and tr_adv.reward.shape == (2, 6, 4)
-    grouped = np.asarray(tr.reward).reshape(6, 2, 4).transpose(1, 0, 2)
+    grouped = np.asarray(tr.reward).reshape(6, 4, 2).transpose(2, 0, 1)  # adversary j attacks envs j, j + 2, ...
     np.testing.assert_array_equal(np.asarray(tr_adv.reward), -grouped)
-    np.testing.assert_array_equal(np.asarray(tr_adv.obs), np.asarray(tr.obs[..., :16]).reshape(6, 2, 4, 16)
-                                  .transpose(1, 0, 2, 3))
+    np.testing.assert_array_equal(np.asarray(tr_adv.obs), np.asarray(tr.obs[..., :16]).reshape(6, 4, 2, 16)
+                                  .transpose(2, 0, 1, 3))
+    np.testing.assert_array_equal(np.asarray(rollout.ungroup(rollout.group(tr.obs[0], 2))), np.asarray(tr.obs[0]))
 
 
 def test_rarl_is_the_m1_case_and_crn_scoring():

@@ -7,6 +7,9 @@ Environment-agnostic: a rollout (written elsewhere) fills a `Transition` of [T, 
 See: https://arxiv.org/abs/1707.06347 (PPO), https://arxiv.org/abs/1506.02438 (GAE).
 """
 
+from collections.abc import Callable
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -201,7 +204,7 @@ init_train_state_jit = jax.jit(init_train_state, static_argnums=(1, 2, 3, 4))
 
 
 def update(train_state: TrainState, transitions: Transition, key: jax.Array,
-           cfg: PPOConfig) -> tuple[TrainState, Metrics]:
+           cfg: PPOConfig, constrain: Callable[[Any], Any] | None = None) -> tuple[TrainState, Metrics]:
     """One PPO update: num_epochs x num_minibatches Adam steps on a rollout.
 
     The obs normalizer is updated with the rollout's obs first, so the gradient steps see the new
@@ -213,6 +216,8 @@ def update(train_state: TrainState, transitions: Transition, key: jax.Array,
       transitions: [T, B, ...] rollout, see `Transition`.
       key: PRNG key for the minibatch permutations.
       cfg: hyperparameters (static).
+      constrain: optional sharding constraint for the minibatches [num_minibatches, mb_size, ...] (a multi-device
+        run splits axis 1 over its env devices: reforma_jax/sharding.py); it changes placement, not values.
 
     Returns:
       the new train state and metrics averaged over all minibatch steps (`ppo_loss` metrics plus
@@ -250,6 +255,8 @@ def update(train_state: TrainState, transitions: Transition, key: jax.Array,
         perm = jax.random.permutation(epoch_key, num_samples)
         minibatches = jax.tree.map(
             lambda x: x[perm].reshape((cfg.num_minibatches, mb_size) + x.shape[1:]), batch)
+        if constrain is not None:  # each device gathers its share of every minibatch: data-parallel SGD steps
+            minibatches = constrain(minibatches)
         return jax.lax.scan(sgd_step, carry, minibatches)
 
     (trainable, opt_state), metrics = jax.lax.scan(

@@ -13,18 +13,29 @@ from reforma_jax.rl.ppo import Transition
 from reforma_jax.tasks import STATE_DIM, Disturbance, Env, EnvState, history
 
 
+def group(x: jax.Array, k: int) -> jax.Array:
+    """[B, ...] → [k, B/k, ...]: group j holds envs j, j + k, j + 2k, ... (strided, not contiguous, so that an
+    env batch split into equal contiguous blocks over devices holds an equal share of every group; see
+    reforma_jax/sharding.py)."""
+    return jnp.swapaxes(x.reshape((-1, k) + x.shape[1:]), 0, 1)
+
+
+def ungroup(x: jax.Array) -> jax.Array:
+    """The inverse of `group`: [k, B/k, ...] → [B, ...]."""
+    return jnp.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:])
+
+
 def adversary_act(adv: ACParams, obs: jax.Array, key: jax.Array):
-    """Stacked adversaries [k] act on their groups: obs [B, ...] is split into k contiguous groups of B/k."""
+    """Stacked adversaries [k] act on their groups (`group`: adversary j attacks envs j, j + k, ...); returns the
+    actions [B, 4] in env order and the raw actions and log-probs [k, B/k, ...] in group order."""
     k = jax.tree.leaves(adv)[0].shape[0]
-    grouped = obs.reshape((k, -1) + obs.shape[1:])
-    a, raw, logp = jax.vmap(networks.sample_action)(adv, grouped, jax.random.split(key, k))
-    return a.reshape(obs.shape[:1] + a.shape[2:]), raw, logp
+    a, raw, logp = jax.vmap(networks.sample_action)(adv, group(obs, k), jax.random.split(key, k))
+    return ungroup(a), raw, logp
 
 
 def _adv_value(adv: ACParams, obs: jax.Array, priv: jax.Array) -> jax.Array:
     k = jax.tree.leaves(adv)[0].shape[0]
-    g = lambda x: x.reshape((k, -1) + x.shape[1:])  # noqa: E731
-    return jax.vmap(networks.value)(adv, g(obs), g(priv))
+    return jax.vmap(networks.value)(adv, group(obs, k), group(priv, k))
 
 
 # A deterministic protagonist: batched env state [N] → action [N, 4]. It picks what it may see: a deployed
@@ -59,7 +70,7 @@ def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array,
             ) -> tuple[EnvState, Transition | None, Transition | None, dict[str, jax.Array]]:
     """`unroll` steps of the batched envs `states` [B] under the stochastic protagonist policy `params`.
 
-    adv: optional stacked adversaries [k] (B divisible by k); adversary j attacks envs j·B/k … (j+1)·B/k − 1
+    adv: optional stacked adversaries [k] (B divisible by k); adversary j attacks envs j, j + k, j + 2k, … (`group`)
     through NR-MDP mixing with each episode's α (paper eq. 2). Adversaries see s_t only and get −r (zero-sum).
     frozen_act: instead of `params`, a frozen deterministic protagonist as deployed (a policy under attack);
     it yields no protagonist transitions. alpha: override every episode's α (default: the α drawn at reset).
@@ -93,7 +104,7 @@ def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array,
         tr_adv = None
         if adv is not None:
             k = logp_a.shape[0]
-            g = lambda x: x.reshape((k, -1) + x.shape[1:])  # noqa: E731
+            g = lambda x: group(x, k)  # noqa: E731
             tr_adv = Transition(obs=g(adv_obs), priv=g(s.priv), raw_action=raw_a, log_prob=logp_a,
                                 value=_adv_value(adv, adv_obs, s.priv), reward=-g(s2.reward),
                                 next_value=_adv_value(adv, s2.final_obs[:, :STATE_DIM], s2.final_priv),

@@ -13,7 +13,8 @@
 # Keep to 3–4 processes per call where REFORMA trains (10 processes made its compiles take 240 s + 140 s), and set
 # JAX_COMPILATION_CACHE_DIR to a carried folder to reuse compiled programs across calls.
 #
-# Knobs (environment): TASKS ("hover gate"), CONTROLLER (parity), SEEDS (10), STEPS (2e7), ADAPT (3e6),
+# Knobs (environment): TASKS ("hover gate"), METHODS (both/evaluate: "ppo rarl rolah reforma reforma-n"),
+# CONTROLLER (parity), SEEDS (10), STEPS (2e7), ADAPT (3e6),
 # ADV_ITERS (40), LIMIT_S (wall limit of the whole script, 580: evaluation is stopped with SIGTERM there and keeps
 # the conditions it finished), DEADLINE_S (train: start no method after, 330).
 set -u
@@ -36,7 +37,7 @@ for t in $tasks; do
       pids+=($!)
     done
   elif [ "$stage" = both ]; then  # one process chain per method: train, then evaluate until the deadline
-    for m in ppo rarl rolah reforma reforma-n; do
+    for m in ${METHODS:-ppo rarl rolah reforma reforma-n}; do
       ( timeout -s TERM -k 20 "$(left)" python experiments/paper_tables.py train --task "$t" --methods "$m" \
           "${common[@]}" --keep "$work/runs" &&
         timeout -s TERM -k 20 "$(left)" python experiments/paper_tables.py evaluate --task "$t" --methods "$m" \
@@ -45,7 +46,7 @@ for t in $tasks; do
       pids+=($!)
     done
   else
-    for m in ppo rarl rolah reforma reforma-n; do
+    for m in ${METHODS:-ppo rarl rolah reforma reforma-n}; do
       timeout -s TERM -k 20 "$(left)" python experiments/paper_tables.py evaluate --task "$t" --methods "$m" "${common[@]}" \
         --runs "${RUNS:-$work/runs}" --part "$work/parts/${ctrl}_${t}_${m}.json" \
         > "$work/logs/eval_${ctrl}_${t}_${m}.log" 2>&1 &

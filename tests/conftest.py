@@ -4,7 +4,13 @@ same tiny trainer in a run and its resume, say) compile once per session. Compil
 import os
 import tempfile
 
-import jax
+# Compile fast, run slower: the suite is dominated by XLA:CPU compiling tiny programs, and LLVM's optimization
+# passes are most of that (a herd test: 70 s → 47 s cold). Set before JAX initializes its backend; subprocesses
+# (the notebook kernels, the sharded worker) inherit it.
+os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0",
+                                    "--xla_llvm_disable_expensive_passes=true"]).strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir",
                   os.environ.get("REFORMA_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "reforma_jax_test_xla")))

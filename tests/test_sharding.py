@@ -57,7 +57,8 @@ def test_sharded_run_equals_single_device_run(tmp_path):
     (tmp_path / "cfg.json").write_text(json.dumps({**over, "chunks": 2}))
     (tmp_path / "in.pkl").write_bytes(pickle.dumps(host0))
     cache = jax.config.jax_compilation_cache_dir
-    env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip(), "PYTHONPATH": str(REPO),
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()
+    env = {**os.environ, "XLA_FLAGS": flags, "PYTHONPATH": str(REPO),
            **({"JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
               if cache else {})}
     files = [str(tmp_path / f) for f in ("cfg.json", "in.pkl", "out.pkl", "ckpt")]

@@ -1,6 +1,7 @@
 """The trainer: CLI validation, vmapped seeds, checkpoint/resume equality, and a tiny run that learns to hover."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from reforma_jax import checkpoint, train
-from reforma_jax.config import build_config
+from reforma_jax.config import build_config, parse_value
 from reforma_jax.policy import act_fn, load_policy
 from reforma_jax.rl import rollout
 
@@ -109,15 +110,25 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(tmp_path):
 
 # --- learning -------------------------------------------------------------------------------------------------
 def test_tiny_hover_run_learns(tmp_path):
-    """A small CPU run lifts the deterministic normalized return clearly above the untrained policy's."""
-    cfg = build_config("tiny", {"num_envs": 128, "unroll": 16, "total_steps": 800_000, "iters_per_chunk": 49,
-                                "eval_episodes": 64, "checkpoint_every": 100, "lr": 1e-3,
-                                "actor_hidden": (32, 32), "critic_hidden": (64, 64), "num_minibatches": 4,
-                                "num_epochs": 4})
+    """A small CPU run (the CLI, in a subprocess) lifts the deterministic normalized return clearly above the
+    untrained policy's. The subprocess compiles with XLA's default optimization: this test is mostly run time, and
+    conftest turns LLVM's expensive passes off for the compile-bound rest of the suite."""
+    sets = {"unroll": "16", "iters_per_chunk": "49", "eval_episodes": "64", "checkpoint_every": "100", "lr": "1e-3",
+            "actor_hidden": "32,32", "critic_hidden": "64,64", "num_minibatches": "4", "num_epochs": "4"}
+    over = {k: parse_value(v) for k, v in sets.items()}
+    cfg = build_config("tiny", {"num_envs": 128, "total_steps": 800_000, **over})
     tr = train.make_train(cfg)
     keys = jax.random.split(jax.random.PRNGKey(7), cfg.eval_episodes)
     untrained = jax.jit(lambda k: tr.evaluate(tr.init(jax.random.PRNGKey(0)), k))(keys)
-    s = train.run(cfg, tmp_path / "learn", progress=False)
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(("--xla_backend_opt",
+                                                                                               "--xla_llvm_disable")))
+    cmd = [sys.executable, "-m", "reforma_jax.train", "hover", "--method", "ppo", "--preset", "tiny", "--num-envs",
+           "128", "--steps", "800000", "--out", str(tmp_path / "learn"), "--no-progress",
+           *[a for k, v in sets.items() for a in ("--set", f"{k}={v}")]]
+    p = subprocess.run(cmd, env={**os.environ, "XLA_FLAGS": flags}, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    s = json.loads((tmp_path / "learn" / "summary.json").read_text())
+    assert json.loads((tmp_path / "learn" / "config.json").read_text()) == cfg.to_dict()  # the same run as `cfg`
     print(f"\nuntrained {float(untrained.mean()):.3f} → trained {s['normalized_return_mean']:.3f} "
           f"after {s['env_steps_per_seed']:,} env steps ({s['wall_s']:.0f} s)")
     assert s["normalized_return_mean"] > float(untrained.mean()) + 0.08

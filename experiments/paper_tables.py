@@ -169,7 +169,7 @@ def make_table(args, runs: Path, parts: list[dict[str, Any]], out: Path) -> dict
             rec["latent"] = json.loads((d / "latent.json").read_text())
         training[r["method"]] = rec
     res.update({"training": training, "evaluation": [{k: p[k] for k in ("command", "versions", "wall_s")}
-                                                      for p in parts],
+                                                      | {"interrupted": bool(p.get("interrupted"))} for p in parts],
                 "significance": significance(res["runs"]), "paper": paper_values(res["task"]),
                 "table_command": _command()})
     out.mkdir(parents=True, exist_ok=True)
@@ -201,6 +201,12 @@ def header(name: str, res: dict[str, Any]) -> str:
               f"compile {t['compile_s']:.0f} s)" for m, t in res["training"].items()]
     lines += [f"- evaluate: `{e['command']}` (wall {e['wall_s']:.0f} s)" for e in res["evaluation"]]
     lines += [f"- table: `{res['table_command']}`", ""]
+    missing = [m for m in METHODS if m not in res["training"]]
+    stopped = any(e["interrupted"] for e in res["evaluation"])
+    if missing or stopped:
+        why = ([f"no {', '.join(missing)} runs"] if missing else []) + (
+            ["evaluations stopped at their time limit (missing conditions show –)"] if stopped else [])
+        lines += [f"**Partial:** {'; '.join(why)}. The protocol is 10 seeds of all five methods.", ""]
     for m, t in res["training"].items():
         if "latent" in t:
             lat = t["latent"]

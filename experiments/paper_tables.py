@@ -26,7 +26,6 @@ import argparse
 import json
 import shutil
 import signal
-import sys
 import time
 from itertools import combinations
 from pathlib import Path
@@ -71,10 +70,6 @@ def table_name(task: str, controller: str) -> str:
     return f"table{2 if task == 'hover' else 3}_{task}" + ("" if controller == "parity" else f"_{controller}")
 
 
-def _command() -> str:
-    return " ".join([Path(sys.executable).name, *sys.argv])
-
-
 def _methods(text: str) -> list[str]:
     out = [m for m in text.split(",") if m]
     bad = [m for m in out if m not in METHODS]
@@ -95,7 +90,7 @@ def train_methods(args, keep: Path) -> None:
                                    adapt_steps=args.adapt_steps, controller=args.controller)
         d = Path(args.work) / f"{name}_{method}"
         common.train_fresh(cfg, d, f"{name}/{method}")
-        (d / "train_command.txt").write_text(_command() + "\n")
+        (d / "train_command.txt").write_text(common.command(None, "paper_tables.py") + "\n")
         if cfg.is_reforma:
             lat = latent_diagnostics(cfg, d)
             (d / "latent.json").write_text(json.dumps(lat, indent=2))
@@ -123,7 +118,8 @@ def evaluate_methods(args, runs: Path) -> dict[str, Any]:
     name = table_name(args.task, args.controller)
     dirs = [runs / f"{name}_{m}" for m in _methods(args.methods)]
     res = evaluate.evaluate_runs(dirs, episodes=args.episodes, budget=_budget(args))
-    return res | {"command": _command(), "versions": versions(), "wall_s": time.perf_counter() - t0}
+    return res | {"command": common.command(None, "paper_tables.py"), "versions": versions(),
+                  "wall_s": time.perf_counter() - t0}
 
 
 def significance(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -171,7 +167,7 @@ def make_table(args, runs: Path, parts: list[dict[str, Any]], out: Path) -> dict
     res.update({"training": training, "evaluation": [{k: p[k] for k in ("command", "versions", "wall_s")}
                                                       | {"interrupted": bool(p.get("interrupted"))} for p in parts],
                 "significance": significance(res["runs"]), "paper": paper_values(res["task"]),
-                "table_command": _command()})
+                "table_command": common.command(None, "paper_tables.py")})
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps(res, indent=2))
     text = header(name, res) + evaluate.markdown(res, paper_values(res["task"])) + "\n" + significance_md(res)

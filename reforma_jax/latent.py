@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 from pathlib import Path
 from typing import Any
@@ -269,15 +268,18 @@ def alpha_readout_spearman(latent: np.ndarray, alive: np.ndarray, alpha: np.ndar
 
 def latent_diagnostics(cfg: TrainConfig, run_dir: str | Path, episodes: int = 256, warmup: int = 100,
                        seed: int = 4242) -> dict[str, Any]:
-    """Phase-2 diagnostics of a finished REFORMA run (its `checkpoints_phase2/`), per seed and averaged."""
-    from reforma_jax import train
-
+    """Phase-2 diagnostics of a finished REFORMA run (its `checkpoints_phase2/`), per seed and averaged: its deployed
+    policy flies held-out episodes, each at the α it drew, attacked by the run's strongest herd adversary."""
     _, carry = load_phase2(run_dir)
+    env = tasks.Env(cfg.task_config(history=True))
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)  # held out: not the training episodes
-    traced = jax.jit(functools.partial(train.trace_latents, cfg))
+    drawn = jax.vmap(env.reset)(keys).alpha  # each episode keeps the α it draws at reset
+    alpha_sched = jnp.broadcast_to(drawn[:, None], (episodes, env.cfg.max_steps))
+    traced = jax.jit(trace, static_argnums=0)
     rows = []
     for i in range(cfg.seeds):
-        out = jax.device_get(traced(index(carry, i), keys))
+        policy, prot, adversary = seed_parts(cfg, carry, i)
+        out = jax.device_get(traced(env, policy, adversary, keys, alpha_sched, prot))
         alive, alpha = out["alive"], out["alpha"][0]
         se = np.sum((out["z"] - out["z_hat"]) ** 2, axis=-1)
         rows.append({"mse": float(se[alive].mean()),

@@ -125,10 +125,6 @@ def place(mesh: Mesh, carry: Any) -> Any:
     return jax.device_put(carry, carry_shardings(mesh, carry), may_alias=False)
 
 
-def replicated(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, P())
-
-
 def describe(mesh: Mesh) -> dict[str, Any]:
     return {"devices": int(mesh.devices.size), "seed_shards": int(mesh.shape[SEEDS]),
             "env_shards": int(mesh.shape[ENVS]), "device_kind": mesh.devices.flat[0].device_kind}

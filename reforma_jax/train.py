@@ -235,35 +235,6 @@ def _make_adapt(cfg: TrainConfig, mesh: Any) -> Trainer:
     return Trainer(cfg=cfg, mesh=mesh, env=env, init=init, init_seeds=init_seeds, chunk=chunk, evaluate=evaluate)
 
 
-def trace_latents(cfg: TrainConfig, carry: AdaptCarry, keys: jax.Array, alpha: jax.Array | None = None,
-                  steps: int | None = None) -> dict[str, jax.Array]:
-    """Deterministic episodes of the deployed policy (acting with ẑ) attacked by the run's worst adversary at each
-    episode's α (or `alpha` [steps] per episode step: a schedule, which e_t and hence z follow), one seed: z_t
-    [T, N, 8] (what μ would say, from e_t), ẑ_t [T, N, 8], α [T, N] and alive [T, N] (before the first
-    termination). For the phase-2 MSE on held-out episodes and ẑ's read-out of α (reforma_jax/latent.py flies
-    the exported policy for Fig. 4)."""
-    env = tasks.Env(cfg.task_config(history=True))
-    sched = None if alpha is None else jnp.asarray(alpha, jnp.float32)
-    T = steps or (env.cfg.max_steps if sched is None else sched.shape[0])
-    prot, rho = carry.protagonist, carry.adapt.rho
-    worst = index(carry.attackers, 0)
-
-    def body(c, _):
-        s, alive = c
-        z = rma.factor_latent(prot, s.obs, rma.side_input(s.priv, s.prev_state, s.last_ap))
-        z_hat = rma.adapted_latent(prot, rho, rollout.obs_window(s), cfg.method)
-        s2 = jax.vmap(lambda st, a, aa: env.step(st, a, aa, sched))(
-            s, networks.deterministic_action(prot, s.obs, z_hat),
-            networks.deterministic_action(worst, s.obs[:, :tasks.STATE_DIM]))
-        return (s2, alive & ~s2.done), {"z": z, "z_hat": z_hat, "alpha": s.alpha, "alive": alive}
-
-    s0 = jax.vmap(env.reset)(keys)
-    if sched is not None:
-        s0 = jax.vmap(lambda st: env.with_alpha(st, sched[0]))(s0)
-    _, out = jax.lax.scan(body, (s0, jnp.ones(keys.shape[0], bool)), None, length=T)
-    return out
-
-
 def seed_keys_for(cfg: TrainConfig) -> jax.Array:
     """Seed i of a run uses PRNGKey(cfg.seed + i): a vmapped run's seed i equals a single run with --seed i."""
     return jax.vmap(jax.random.PRNGKey)(jnp.arange(cfg.seeds) + cfg.seed)

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from reforma_jax import evaluate, train
+from reforma_jax import checkpoint, evaluate, train
 from reforma_jax.config import TrainConfig, build_config
 
 
@@ -64,11 +64,26 @@ def method_config(preset: str, task: str, method: str, *, seeds: int, steps: flo
     return build_config(preset, over)
 
 
-def train_fresh(cfg: TrainConfig, run_dir: Path, label: str = "") -> dict[str, Any]:
-    """Train `cfg` into an emptied `run_dir`; → the summary without per-phase details, plus the config."""
-    shutil.rmtree(run_dir, ignore_errors=True)
-    s = train.run(cfg, run_dir, progress=False)
-    print(f"trained {label or f'{cfg.task}/{cfg.method}'}: {s['normalized_return_mean']:.3f} ± "
-          f"{s['normalized_return_std']:.3f} (wall {s['wall_s']:.0f} s, train {s['train_s']:.0f} s, compile "
-          f"{s['compile_s']:.0f} s)", flush=True)
+def train_fresh(cfg: TrainConfig, run_dir: Path, label: str = "", *, resume: bool = False) -> dict[str, Any]:
+    """Train `cfg` into an emptied `run_dir`; → the summary without per-phase details, plus the config.
+
+    resume: if `run_dir` already holds this config's run, continue it from its checkpoint, or, when it finished,
+    return its summary without training (a stopped device call picks up where it was)."""
+    label = label or f"{cfg.task}/{cfg.method}"
+    done = run_dir / "summary.json"
+    if resume and checkpoint.latest_step(run_dir / "checkpoints") is not None:
+        saved = json.loads((run_dir / "config.json").read_text())
+        if saved != cfg.to_dict():
+            raise SystemExit(f"error: {run_dir} holds a run of another config; it cannot be resumed")
+        if done.is_file() and (prev := json.loads(done.read_text())).get("deployed") and not prev["interrupted"]:
+            print(f"{label}: already trained in {run_dir}", flush=True)
+            s = prev
+        else:
+            s = train.run(cfg, run_dir, resume=True, progress=False)
+    else:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        s = train.run(cfg, run_dir, progress=False)
+    state = "interrupted (checkpoint saved)" if s["interrupted"] else "trained"
+    print(f"{state} {label}: {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} (wall "
+          f"{s['wall_s']:.0f} s, train {s['train_s']:.0f} s, compile {s['compile_s']:.0f} s)", flush=True)
     return {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {"config": cfg.to_dict()}

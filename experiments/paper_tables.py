@@ -78,20 +78,28 @@ def _methods(text: str) -> list[str]:
     return out
 
 
-def train_methods(args, keep: Path) -> None:
-    """Train each method (seeds vmapped) into --work, then copy what the table needs to keep/<table>_<method>."""
+def train_methods(args, keep: Path) -> bool:
+    """Train each method (seeds vmapped) into --work, then copy what the table needs to keep/<table>_<method>;
+    → whether every method finished (not skipped or interrupted)."""
+    complete = True
     t0 = time.perf_counter()
     name = table_name(args.task, args.controller)
     for method in _methods(args.methods):
         if time.perf_counter() - t0 > args.deadline_s:
             print(f"skipping {method}: past --deadline-s {args.deadline_s:g}", flush=True)
+            complete = False
             continue
         cfg = common.method_config(args.preset, args.task, method, seeds=args.seeds, steps=args.steps,
                                    adapt_steps=args.adapt_steps, controller=args.controller)
         d = Path(args.work) / f"{name}_{method}"
-        common.train_fresh(cfg, d, f"{name}/{method}")
-        (d / "train_command.txt").write_text(common.command(None, "paper_tables.py") + "\n")
-        if cfg.is_reforma:
+        s = common.train_fresh(cfg, d, f"{name}/{method}", resume=args.resume)
+        if s["interrupted"]:
+            print(f"{name}/{method}: not kept (rerun with --resume to continue it)", flush=True)
+            complete = False
+            continue
+        if not (d / "train_command.txt").is_file() or not args.resume:
+            (d / "train_command.txt").write_text(common.command(None, "paper_tables.py") + "\n")
+        if cfg.is_reforma and not (args.resume and (d / "latent.json").is_file()):
             lat = latent_diagnostics(cfg, d)
             (d / "latent.json").write_text(json.dumps(lat, indent=2))
             print(f"{name}/{method} phase 2: MSE {lat['mse_mean']:.3f} (var z {lat['z_var_mean']:.2f}), Spearman(α, "
@@ -105,6 +113,7 @@ def train_methods(args, keep: Path) -> None:
                     shutil.copy(d / f, dst / f)
             for p in d.glob("policy_seed*"):
                 shutil.copytree(p, dst / p.name)
+    return complete
 
 
 def _budget(args) -> evaluate.AttackBudget:
@@ -117,7 +126,16 @@ def evaluate_methods(args, runs: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     name = table_name(args.task, args.controller)
     dirs = [runs / f"{name}_{m}" for m in _methods(args.methods)]
-    res = evaluate.evaluate_runs(dirs, episodes=args.episodes, budget=_budget(args))
+    previous = []
+    if args.previous:  # a part file or a directory of parts: keep what they hold for these runs
+        src = Path(args.previous)
+        files = sorted(src.glob("*.json")) if src.is_dir() else [src]
+        previous = [p for p in map(evaluate.read_result, files)
+                    if p.get("task") == args.task and p.get("controller") == args.controller]
+    try:
+        res = evaluate.evaluate_runs(dirs, episodes=args.episodes, budget=_budget(args), previous=previous)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     return res | {"command": common.command(None, "paper_tables.py"), "versions": versions(),
                   "wall_s": time.perf_counter() - t0}
 
@@ -244,14 +262,20 @@ def main() -> None:
     ap.add_argument("--runs", default=None, help="evaluate/table: the kept runs (default: --work)")
     ap.add_argument("--part", default=None, help="evaluate: write this part's JSON here")
     ap.add_argument("--parts", default=None, help="table: the directory of evaluation parts (*.json)")
+    ap.add_argument("--previous", default=None,
+                    help="evaluate: earlier part(s) (a file or a directory): keep their conditions, evaluate the rest")
+    ap.add_argument("--resume", action="store_true",
+                    help="train: continue runs of the same config found in --work (skip finished ones)")
     ap.add_argument("--deadline-s", type=float, default=float("inf"), help="train: start no method past this time")
     ap.add_argument("--out", default="experiments/results")
     args = ap.parse_args()
-    signal.signal(signal.SIGTERM, _interrupt)  # `timeout`: keep what finished (a part marks itself interrupted)
+    # `timeout`: evaluation keeps what finished (a part marks itself interrupted); training wants SIGINT (`timeout -s
+    # INT`), which finishes the running chunk and saves a checkpoint
+    signal.signal(signal.SIGTERM, _interrupt)
     work = Path(args.work)
     runs = Path(args.runs or args.keep or work)
-    if args.stage in ("all", "train"):
-        train_methods(args, Path(args.keep or work))
+    if args.stage in ("all", "train") and not train_methods(args, Path(args.keep or work)):
+        raise SystemExit(3)  # not all trained: no evaluation
     if args.stage == "evaluate":
         part = evaluate_methods(args, runs)
         path = Path(args.part or (runs / "parts" / f"{args.methods.replace(',', '_')}.json"))

@@ -117,15 +117,20 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
 
     The env is the task with α from each condition (not a training range) and the history the policy reads;
     neither changes the episodes' draws, so every method sees the same drones, starts and noise. Results go into
-    `out` as each condition finishes (pass a dict to keep them if the evaluation is interrupted)."""
+    `out` as each condition finishes (pass a dict to keep them if the evaluation is interrupted). Conditions
+    already in `out` are not evaluated again (a resumed evaluation); the adversary seeds of a learned condition
+    depend on its position j in `learned`, so a resume passes the same list."""
     clean, strongest = _programs(task_cfg, policies.history_len, episodes, seed, budget)
     n_seeds = jax.tree.leaves(policies)[0].shape[0]
     out = {} if out is None else out
     for name in fixed:
-        out[name] = np.asarray(clean(policies, tasks.Disturbance.parse(name))).tolist()
+        if name not in out:
+            out[name] = np.asarray(clean(policies, tasks.Disturbance.parse(name))).tolist()
     if learned:
         cfg = ppo.PPOConfig(num_minibatches=budget.minibatches)
         for j, (name, alpha) in enumerate(learned):
+            if name in out:
+                continue
             t0 = time.perf_counter()
             fresh = stack([attack.fresh_adversaries(jax.random.PRNGKey(seed + 7919 * j + i), budget.seeds, cfg)
                            for i in range(n_seeds)])
@@ -160,8 +165,13 @@ def summarize(per_cond: dict[str, list[float]], learned_main: list[str]) -> dict
 
 def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int = 12345, task: str | None = None,
                   learned: bool = True, literal: bool = True, budget: AttackBudget = AttackBudget(),
-                  alpha_train: float = ALPHA_TRAIN, log=print) -> dict[str, Any]:
-    """Evaluate several runs (e.g. one per method) on the same episodes → the suite's result dict."""
+                  alpha_train: float = ALPHA_TRAIN, log=print,
+                  previous: list[dict[str, Any]] = ()) -> dict[str, Any]:
+    """Evaluate several runs (e.g. one per method) on the same episodes → the suite's result dict.
+
+    `previous`: earlier results of this function (e.g. an interrupted evaluation) made with the same episodes,
+    seed, α_train and budget; the conditions they hold for a run (matched by the run directory's name) are kept
+    and only the others are evaluated."""
     loaded = [(Path(d), *load_run(d)) for d in run_dirs]
     task_names = {task or c.task for _, c, _ in loaded}
     controllers = {c.controller for _, c, _ in loaded}
@@ -174,13 +184,20 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
                            "eval_seed": seed, "alpha_train": alpha_train, "learned_alphas": dict(conds),
                            "attack_budget": {**dataclasses.asdict(budget), "env_steps_per_adversary": budget.env_steps},
                            "runs": []}
+    kept = previous_conditions(previous, out)
     # α_train first, then the other multiples, then the paper's literal α: an interrupted run keeps the main rows
     order = [conds[i] for i in (1, 0, 2) if i < len(conds)] + conds[3:]
     for run_dir, cfg, policies in loaded:
         t0 = time.perf_counter()
         task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
-        log(f"{run_dir}: {cfg.method}, {jax.tree.leaves(policies)[0].shape[0]} seed(s)")
-        per: dict[str, list[float]] = {}
+        n_seeds = jax.tree.leaves(policies)[0].shape[0]
+        log(f"{run_dir}: {cfg.method}, {n_seeds} seed(s)")
+        per: dict[str, list[float]] = dict(kept.get(run_dir.name, {}))
+        if any(len(v) != n_seeds for v in per.values()):
+            raise ValueError(f"the earlier evaluation of {run_dir.name} has another seed count than its {n_seeds}")
+        if per:
+            log(f"  resuming: {len([k for k in per if ':' not in k])} condition(s) kept from an earlier evaluation")
+        n_kept = len([k for k in per if ":" not in k])
         try:
             evaluate_policies(task_cfg, policies, episodes=episodes, seed=seed, learned=order, budget=budget,
                               log=log, out=per)
@@ -191,11 +208,43 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
         per = dict(sorted(per.items(), key=lambda kv: (rank.get(kv[0].split(":")[0], len(rank)), kv[0])))
         if per:
             out["runs"].append({"run_dir": str(run_dir), "method": cfg.method,
-                                "seeds": jax.tree.leaves(policies)[0].shape[0], **summarize(per, learned_main),
+                                "seeds": n_seeds, **summarize(per, learned_main),
                                 "per_adversary": {k: v for k, v in per.items() if k.endswith(":per_adversary")},
-                                "seconds": time.perf_counter() - t0, "complete": not out.get("interrupted")})
+                                "seconds": time.perf_counter() - t0, "complete": not out.get("interrupted"),
+                                "kept_conditions": n_kept})
         if out.get("interrupted"):
             break
+    return out
+
+
+def read_result(path: str | Path) -> dict[str, Any]:
+    """An earlier evaluation's JSON (ValueError naming the file if it is not one)."""
+    try:
+        res = json.loads(Path(path).read_text())
+        if not isinstance(res, dict) or not isinstance(res.get("runs"), list):
+            raise ValueError("no 'runs' list")
+        return res
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path} is not an evaluation result: {e}") from None
+
+
+SHARED_KEYS = ("task", "controller", "episodes", "eval_seed", "alpha_train", "attack_budget")
+
+
+def previous_conditions(earlier: list[dict[str, Any]], now: dict[str, Any]) -> dict[str, dict[str, list]]:
+    """{run directory name: {condition: per-seed values, '…:per_adversary': …}} from earlier results of
+    `evaluate_runs` (later ones win). ValueError unless each was made with the same task, episodes, evaluation
+    seed, α_train and attack budget as `now`: otherwise its numbers would not share common random numbers with the
+    new ones."""
+    out: dict[str, dict[str, list]] = {}
+    for e in earlier:
+        diff = [k for k in SHARED_KEYS if e.get(k) != now.get(k)]
+        if diff:
+            raise ValueError(f"an earlier evaluation differs in {diff} ({[e.get(k) for k in diff]} against "
+                             f"{[now.get(k) for k in diff]}); it cannot be resumed")
+        for r in e["runs"]:
+            cond = {k: c["per_seed"] for k, c in r["conditions"].items()} | dict(r.get("per_adversary", {}))
+            out.setdefault(Path(r["run_dir"]).name, {}).update(cond)
     return out
 
 
@@ -258,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--adv-seeds", type=int, default=AttackBudget.seeds)
     ap.add_argument("--adv-iters", type=int, default=AttackBudget.iterations)
     ap.add_argument("--adv-envs", type=int, default=AttackBudget.envs)
+    ap.add_argument("--resume", nargs="+", default=[], metavar="JSON",
+                    help="earlier --json output(s) of the same settings: keep their conditions, evaluate the rest")
     ap.add_argument("--json", default=None, help="write every number to this file")
     ap.add_argument("--md", default=None, help="write the markdown table to this file")
     ap.add_argument("--png", default=None, help="write the bar chart to this file")
@@ -271,8 +322,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     try:
+        previous = [read_result(f) for f in args.resume]
         res = evaluate_runs(args.run_dirs, episodes=args.episodes, seed=args.seed, task=args.task,
-                            learned=not args.no_learned, literal=not args.no_literal, budget=budget)
+                            learned=not args.no_learned, literal=not args.no_literal, budget=budget,
+                            previous=previous)
     except (checkpoint.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

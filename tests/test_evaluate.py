@@ -78,3 +78,26 @@ def test_outputs_and_cli_errors(suite, tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main([str(root / "a"), "--adv-seeds", "0"])
     assert "seeds must be >= 1" in capsys.readouterr().err
+
+
+def test_resume_keeps_earlier_conditions_and_recomputes_the_rest_identically(suite):
+    """A stopped evaluation resumes: conditions of the earlier result are kept as they are (a sentinel proves they
+    are not re-run), the missing ones come out exactly as in an uninterrupted run (same episodes, same adversary
+    seeds), and an earlier result of other settings is refused."""
+    root, res = suite
+    c = json.loads(json.dumps(res["runs"][2]))  # run "c"
+    c["conditions"]["none"]["per_seed"] = [0.123, 0.456]
+    for name in ("randomZ", "learned@0.015"):
+        del c["conditions"][name]
+    del c["per_adversary"]["learned@0.015:per_adversary"]
+    earlier = {**res, "runs": [c], "interrupted": True}
+    again = evaluate.evaluate_runs([root / "c"], episodes=8, budget=TINY_BUDGET, log=lambda *_: None,
+                                   previous=[earlier])
+    r = again["runs"][0]
+    assert r["kept_conditions"] == len(res["runs"][2]["conditions"]) - 2 and r["complete"]
+    assert list(r["conditions"]) == list(res["runs"][2]["conditions"])  # the table's order
+    assert r["conditions"]["none"]["per_seed"] == [0.123, 0.456]
+    for name in ("randomZ", "learned@0.015"):
+        assert r["conditions"][name]["per_seed"] == res["runs"][2]["conditions"][name]["per_seed"], name
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate.evaluate_runs([root / "c"], episodes=4, budget=TINY_BUDGET, log=lambda *_: None, previous=[earlier])

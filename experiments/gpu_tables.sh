@@ -14,6 +14,9 @@
 #   eval   paper_tables.py evaluate --previous WORK/parts: keeps the conditions an earlier (stopped) part holds
 #   fig4   fig4_latent.py on the trained REFORMA run (skipped once WORK/figs/fig4_latent_TASK.json exists)
 #   fig3   fig3_alpha_sweep.py on the kept reforma and reforma-n runs of the tasks (comma-separated) (resumes per task)
+#   table4 table4_herd.py (hover) on the herd sizes METHODS (e.g. 5 or 10,20) into WORK/figs/table4_m<sizes>/,
+#          reusing the table's ROLAH run for m = 10, k = 30 % (resumes per configuration; merge the parts with
+#          table4_herd.py --previous …/table4_hover.json … --budget-s 0)
 # Default JOBS: for each of TASKS one chain per method of METHODS: train+eval.
 #
 # Everything is written under WORK (default /tmp/gpu_tables, kept while the machine stays warm) and packed, without
@@ -65,6 +68,14 @@ step() {  # STAGE TASK METHODS
           [ -f "$work/figs/fig3_alpha_sweep.json" ] && prev=(--previous "$work/figs/fig3_alpha_sweep.json")
           timeout -s TERM -k 30 "$(left)" python experiments/fig3_alpha_sweep.py --runs "${runs[@]}" "${prev[@]}" \
             --budget-s "$(( $(left) - 200 ))" --out "$work/figs" ${FIG_EXTRA:-} ;;
+    table4) local dst="$work/figs/table4_m${m//,/_}" prev=()
+          mkdir -p "$work/table4"
+          [ -d "$work/runs/table2_hover_rolah" ] && [ ! -d "$work/table4/hover_rolah_m10_k3" ] &&
+            cp -r "$work/runs/table2_hover_rolah" "$work/table4/hover_rolah_m10_k3"
+          [ -f "$dst/table4_hover.json" ] && prev=(--previous "$dst/table4_hover.json")
+          timeout -s TERM -k 30 "$(left)" python experiments/table4_herd.py --herd-sizes "$m" --seeds "${SEEDS:-10}" \
+            --steps "${STEPS:-2e7}" --runs "$work/table4" "${prev[@]}" --budget-s "$(( $(left) - 240 ))" \
+            --out "$dst" ${FIG_EXTRA:-} ;;
     *) echo "unknown stage $stage"; return 2 ;;
   esac
 }

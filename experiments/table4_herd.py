@@ -3,6 +3,7 @@ herd, evaluated on no disturbance, noiseX and a fresh learned adversary at α_tr
 
     PYTHONUNBUFFERED=1 python experiments/table4_herd.py --seeds 3 --steps 2e7 --budget-s 480 --out $OUT
     python experiments/table4_herd.py --previous experiments/results/table4_hover.json --seeds 3 --steps 2e7 ...
+    python experiments/table4_herd.py --previous a/table4_hover.json b/table4_hover.json --budget-s 0  # merge only
     python experiments/table4_herd.py --preset tiny --out /tmp/table4                 # CPU smoke run (~1–2 min)
 
 Each (m, k) trains ROLAH with --seeds seeds vmapped in one program (k = round(share × m), at least 1), into
@@ -58,7 +59,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--adv-iters", type=int, default=None)
     ap.add_argument("--adv-envs", type=int, default=None)
     ap.add_argument("--runs", default="/tmp/table4_runs", help="where the trained runs go (finished ones are reused)")
-    ap.add_argument("--previous", default=None, help="an earlier (partial) table4_hover.json to merge")
+    ap.add_argument("--previous", nargs="+", default=[], metavar="JSON",
+                    help="earlier (partial) table4_hover.json files to merge (e.g. grid parts run side by side)")
     ap.add_argument("--budget-s", type=float, default=1e9, help="start no new configuration past this wall time")
     ap.add_argument("--out", default="experiments/results")
     return ap
@@ -83,10 +85,11 @@ def main(argv: list[str] | None = None) -> dict:
                 "steps": int(args.steps), "episodes": args.episodes, "eval_seed": args.eval_seed,
                 "alpha_train": ALPHA_TRAIN, "attack_budget": common.budget_dict(budget)}
     done: dict[tuple[int, str], dict] = {}
-    prev = common.load_previous(ap, args.previous, settings)
-    if prev:
-        done = {(c["herd_size"], c["worst_k"]): c for c in prev["configs"]}
-        print(f"merging {len(done)} configuration(s) from {args.previous}", flush=True)
+    for path in args.previous:
+        prev = common.load_previous(ap, path, settings)
+        if prev:
+            done |= {(c["herd_size"], c["worst_k"]): c for c in prev["configs"]}
+            print(f"merging {len(prev['configs'])} configuration(s) from {path}", flush=True)
     grid = [(int(m), k.strip()) for m in args.herd_sizes.split(",") for k in args.worst_k.split(",")]
     res = {"table": "table4", "command": common.command(argv, "table4_herd.py"),
            "versions": versions(), "settings": settings, "configs": [],

@@ -109,17 +109,11 @@ def fresh_adversary(task_cfg: tasks.TaskConfig, policy: pol.Policy, alpha: float
     env = tasks.Env(dataclasses.replace(task_cfg, alpha_range=(0.0, 0.0), alpha_norm=1.0,
                                         history_len=policy.history_len))
     cfg = ppo.PPOConfig(num_minibatches=minibatches)
-    run = attack.make_attack(env, cfg, envs, unroll, iterations)
     eval_keys = jax.random.split(jax.random.PRNGKey(seed + 31), episodes)
-
-    @jax.jit
-    def train_all(fresh, keys, a):
-        trained, _ = jax.vmap(run, in_axes=(None, 0, 0, None))(policy, fresh, keys, a)
-        scores = jax.vmap(lambda p: jnp.mean(attack.attacked_returns(env, policy, p, eval_keys, a)))(trained.params)
-        return trained.params, scores
-
+    train_all = jax.jit(attack.make_trained_attack(env, cfg, envs, unroll, iterations, eval_keys))
     fresh = attack.fresh_adversaries(jax.random.PRNGKey(seed), seeds, cfg)
-    params, scores = train_all(fresh, jax.random.split(jax.random.PRNGKey(seed + 1), seeds), jnp.float32(alpha))
+    params, scores = train_all(policy, fresh, jax.random.split(jax.random.PRNGKey(seed + 1), seeds),
+                               jnp.float32(alpha))
     scores = np.asarray(scores)
     return index(params, int(np.argmin(scores))), scores.tolist()
 

@@ -65,6 +65,22 @@ def attacked_returns(env: tasks.Env, policy: pol.Policy, adversary: ACParams, ke
     return rollout.episode_returns(env, pol.act_fn(policy), keys, adversary=adv, alpha=alpha)
 
 
+def make_trained_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int,
+                        eval_keys: jax.Array) -> Any:
+    """→ attack(policy, adversaries [n], keys [n], alpha) → (trained adversary params [n], mean return [n] of the
+    policy against each on the evaluation episodes `eval_keys`): n fresh adversary seeds trained against the
+    frozen policy, iterations × num_envs × unroll env steps each. Pure and jittable."""
+    attack = make_attack(env, cfg, num_envs, unroll, iterations)
+
+    def run(policy: pol.Policy, adversaries: ppo.TrainState, keys: jax.Array,
+            alpha: jax.Array) -> tuple[ACParams, jax.Array]:
+        trained, _ = jax.vmap(attack, in_axes=(None, 0, 0, None))(policy, adversaries, keys, alpha)
+        returns = jax.vmap(lambda a: jnp.mean(attacked_returns(env, policy, a, eval_keys, alpha)))(trained.params)
+        return trained.params, returns
+
+    return run
+
+
 def make_strongest_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int,
                           eval_keys: jax.Array) -> Any:
     """→ strongest(policy, adversaries [n], keys [n], alpha) → mean return [n] of the policy against each of n
@@ -73,10 +89,5 @@ def make_strongest_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unr
     Pure and jittable; vmap it over a stack of policies (e.g. the seeds of a run) with `in_axes=(0, 0, 0, None)`.
     The budget per adversary seed is iterations × num_envs × unroll env steps.
     """
-    attack = make_attack(env, cfg, num_envs, unroll, iterations)
-
-    def strongest(policy: pol.Policy, adversaries: ppo.TrainState, keys: jax.Array, alpha: jax.Array) -> jax.Array:
-        trained, _ = jax.vmap(attack, in_axes=(None, 0, 0, None))(policy, adversaries, keys, alpha)
-        return jax.vmap(lambda a: jnp.mean(attacked_returns(env, policy, a, eval_keys, alpha)))(trained.params)
-
-    return strongest
+    run = make_trained_attack(env, cfg, num_envs, unroll, iterations, eval_keys)
+    return lambda policy, adversaries, keys, alpha: run(policy, adversaries, keys, alpha)[1]

@@ -21,7 +21,6 @@ import shutil
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from reforma_jax import evaluate, tasks, train
@@ -102,7 +101,8 @@ def main() -> None:
 
 
 def table(res: dict, args) -> None:
-    print(f"\ndevice {jax.devices()[0].device_kind}; task {args.task} ({args.controller}); α_train = {ALPHA_TRAIN}; "
+    device = res.get("versions", {}).get("devices", ["?"])[0]  # the result's device, not this machine's
+    print(f"\ndevice {device}; task {args.task} ({args.controller}); α_train = {ALPHA_TRAIN}; "
           f"{args.seeds} seeds; {int(args.steps):,} env steps/seed (REFORMA + {int(args.adapt_steps):,} in phase 2)")
     print("| method | no disturbance | same episodes as the attack | learned α_train (strongest) | wall s | train s | "
           "compile s | env steps/s | phase-2 MSE | Spearman(α, ẑ read-out) |")

@@ -183,7 +183,8 @@ def make_table(args, runs: Path, parts: list[dict[str, Any]], out: Path) -> dict
             rec["latent"] = json.loads((d / "latent.json").read_text())
         training[r["method"]] = rec
     res.update({"training": training, "evaluation": [{k: p[k] for k in ("command", "versions", "wall_s")}
-                                                      | {"interrupted": bool(p.get("interrupted"))} for p in parts],
+                                                      | {"interrupted": bool(p.get("interrupted")),
+                                                         "resumed_from": p.get("resumed_from", [])} for p in parts],
                 "significance": significance(res["runs"]), "paper": paper_values(res["task"]),
                 "table_command": common.command(None, "paper_tables.py")})
     out.mkdir(parents=True, exist_ok=True)
@@ -200,7 +201,8 @@ def header(name: str, res: dict[str, Any]) -> str:
     cfg, b = tr["config"], res["attack_budget"]
     refs = [t for t in res["training"].values() if t["config"]["method"].startswith("reforma")]
     devices = sorted({t["versions"]["devices"][0] for t in res["training"].values()}
-                     | {e["versions"]["devices"][0] for e in res["evaluation"]})
+                     | {e["versions"]["devices"][0] for e in res["evaluation"]}
+                     | {r["devices"][0] for e in res["evaluation"] for r in e.get("resumed_from", []) if r["devices"]})
     lines = [f"# {name}", "",
              f"{tr['config']['seeds']} seeds per method (vmapped), {cfg['total_steps']:,} env steps per seed"
              + (f" (REFORMA / REFORMA-n: + {refs[0]['config']['adapt_steps']:,} in phase 2)" if refs else "")
@@ -213,13 +215,18 @@ def header(name: str, res: dict[str, Any]) -> str:
              "", "Commands:", ""]
     lines += [f"- train {m}: `{t.get('command', '?')}` (wall {t['wall_s']:.0f} s, train {t['train_s']:.0f} s, "
               f"compile {t['compile_s']:.0f} s)" for m, t in res["training"].items()]
-    lines += [f"- evaluate: `{e['command']}` (wall {e['wall_s']:.0f} s)" for e in res["evaluation"]]
+    for e in res["evaluation"]:
+        lines.append(f"- evaluate: `{e['command']}` (wall {e['wall_s']:.0f} s)")
+        lines += [f"  - resuming the conditions of `{r['command']}` ({r['devices'][0] if r['devices'] else '?'}, "
+                  f"wall {r['wall_s']:.0f} s)" for r in e.get("resumed_from", [])]
     lines += [f"- table: `{res['table_command']}`", ""]
     missing = [m for m in METHODS if m not in res["training"]]
     stopped = any(e["interrupted"] for e in res["evaluation"])
-    if missing or stopped:
+    few = sorted({t["config"]["seeds"] for t in res["training"].values() if t["config"]["seeds"] < 10})
+    if missing or stopped or few:
         why = ([f"no {', '.join(missing)} runs"] if missing else []) + (
-            ["evaluations stopped at their time limit (missing conditions show –)"] if stopped else [])
+            ["evaluations stopped at their time limit (missing conditions show –)"] if stopped else []) + (
+            [f"{'/'.join(map(str, few))} seeds per method"] if few else [])
         lines += [f"**Partial:** {'; '.join(why)}. The protocol is 10 seeds of all five methods.", ""]
     for m, t in res["training"].items():
         if "latent" in t:

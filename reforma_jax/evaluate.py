@@ -185,6 +185,13 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
                            "attack_budget": {**dataclasses.asdict(budget), "env_steps_per_adversary": budget.env_steps},
                            "runs": []}
     kept = previous_conditions(previous, out)
+    names = {Path(d).name for d, _, _ in loaded}
+    # where the kept conditions came from (an earlier part may itself have been resumed)
+    out["resumed_from"] = [rec for e in previous if any(Path(r["run_dir"]).name in names for r in e["runs"])
+                           for rec in (*e.get("resumed_from", []),
+                                       {"command": e.get("command"), "wall_s": e.get("wall_s"),
+                                        "devices": e.get("versions", {}).get("devices"),
+                                        "runs": sorted(Path(r["run_dir"]).name for r in e["runs"])})]
     # α_train first, then the other multiples, then the paper's literal α: an interrupted run keeps the main rows
     order = [conds[i] for i in (1, 0, 2) if i < len(conds)] + conds[3:]
     for run_dir, cfg, policies in loaded:

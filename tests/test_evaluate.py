@@ -95,6 +95,7 @@ def test_resume_keeps_earlier_conditions_and_recomputes_the_rest_identically(sui
                                    previous=[earlier])
     r = again["runs"][0]
     assert r["kept_conditions"] == len(res["runs"][2]["conditions"]) - 2 and r["complete"]
+    assert [e["runs"] for e in again["resumed_from"]] == [["c"]]  # the provenance of the kept conditions
     assert list(r["conditions"]) == list(res["runs"][2]["conditions"])  # the table's order
     assert r["conditions"]["none"]["per_seed"] == [0.123, 0.456]
     for name in ("randomZ", "learned@0.015"):

@@ -280,5 +280,7 @@ def latent_diagnostics(cfg: TrainConfig, run_dir: str | Path, episodes: int = 25
                      "z_var": float(np.sum(np.var(out["z"][alive], axis=0))),
                      "spearman": alpha_readout_spearman(out["z_hat"], alive, alpha, warmup),
                      "spearman_privileged_z": alpha_readout_spearman(out["z"], alive, alpha, warmup)})
-    mean = {f"{k}_mean": float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+    # a Spearman is NaN where too few episodes survive the warm-up (tiny runs): the mean skips those seeds
+    vals = {k: np.asarray([r[k] for r in rows], dtype=float) for k in rows[0]}
+    mean = {f"{k}_mean": float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in vals.items()}
     return {"per_seed": rows, **mean, "episodes": episodes, "warmup_steps": warmup}

@@ -4,7 +4,6 @@ earlier partial result, and training one method into a fresh run directory."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shutil
 import sys
@@ -30,10 +29,6 @@ def parse(ap: argparse.ArgumentParser, argv: list[str] | None,
 def attack_budget(args: argparse.Namespace, defaults: dict[str, Any]) -> evaluate.AttackBudget:
     return evaluate.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs,
                                  unroll=defaults["adv_unroll"], minibatches=defaults["adv_minibatches"])
-
-
-def budget_dict(budget: evaluate.AttackBudget) -> dict[str, Any]:
-    return {**dataclasses.asdict(budget), "env_steps_per_adversary": budget.env_steps}
 
 
 def command(argv: list[str] | None, script: str) -> str:

@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> dict:
     alphas = [round(m * ALPHA_TRAIN, 6) for m in multiples]
     settings = {"alphas": alphas, "alpha_train": ALPHA_TRAIN, "train_range": [0.0, TRAIN_RANGE * ALPHA_TRAIN],
                 "episodes": args.episodes, "eval_seed": args.eval_seed,
-                "attack_budget": common.budget_dict(budget)}
+                "attack_budget": budget.as_dict()}
     res = {"figure": "fig3", "command": common.command(argv, "fig3_alpha_sweep.py"), "versions": versions(),
            "settings": settings, "tasks": {}, "skipped": []}
     prev = common.load_previous(ap, args.previous, settings)

@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> dict:
     budget = common.attack_budget(args, d)
     settings = {"task": "hover", "controller": args.controller, "preset": args.preset, "seeds": args.seeds,
                 "steps": int(args.steps), "episodes": args.episodes, "eval_seed": args.eval_seed,
-                "alpha_train": ALPHA_TRAIN, "attack_budget": common.budget_dict(budget)}
+                "alpha_train": ALPHA_TRAIN, "attack_budget": budget.as_dict()}
     done: dict[tuple[int, str], dict] = {}
     for path in args.previous:
         prev = common.load_previous(ap, path, settings)

@@ -65,6 +65,10 @@ class AttackBudget:
     def env_steps(self) -> int:
         return self.iterations * self.envs * self.unroll
 
+    def as_dict(self) -> dict[str, int]:
+        """The fields plus the env steps per adversary (what results record)."""
+        return {**dataclasses.asdict(self), "env_steps_per_adversary": self.env_steps}
+
 
 def learned_conditions(alpha_train: float = ALPHA_TRAIN, literal: bool = True) -> list[tuple[str, float]]:
     """[(name, α)]: 'learned0.5x' … at multiples of α_train, then 'learned@0.005' … (the paper's literal α)."""
@@ -182,7 +186,7 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
     learned_main = [n for n, _ in conds[:len(LEARNED_MULTIPLES)]]
     out: dict[str, Any] = {"task": task_names.pop(), "controller": controllers.pop(), "episodes": episodes,
                            "eval_seed": seed, "alpha_train": alpha_train, "learned_alphas": dict(conds),
-                           "attack_budget": {**dataclasses.asdict(budget), "env_steps_per_adversary": budget.env_steps},
+                           "attack_budget": budget.as_dict(),
                            "runs": []}
     kept = previous_conditions(previous, out)
     names = {Path(d).name for d, _, _ in loaded}
@@ -202,9 +206,9 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
         per: dict[str, list[float]] = dict(kept.get(run_dir.name, {}))
         if any(len(v) != n_seeds for v in per.values()):
             raise ValueError(f"the earlier evaluation of {run_dir.name} has another seed count than its {n_seeds}")
-        if per:
-            log(f"  resuming: {len([k for k in per if ':' not in k])} condition(s) kept from an earlier evaluation")
         n_kept = len([k for k in per if ":" not in k])
+        if n_kept:
+            log(f"  resuming: {n_kept} condition(s) kept from an earlier evaluation")
         try:
             evaluate_policies(task_cfg, policies, episodes=episodes, seed=seed, learned=order, budget=budget,
                               log=log, out=per)

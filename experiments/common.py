@@ -4,14 +4,19 @@ earlier partial result, and training one method into a fresh run directory."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import shutil
+import signal
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from reforma_jax import checkpoint, evaluate, train
 from reforma_jax.config import TrainConfig, build_config
+from reforma_jax.runlog import versions
 
 
 def parse(ap: argparse.ArgumentParser, argv: list[str] | None,
@@ -82,3 +87,67 @@ def train_fresh(cfg: TrainConfig, run_dir: Path, label: str = "", *, resume: boo
     print(f"{state} {label}: {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} (wall "
           f"{s['wall_s']:.0f} s, train {s['train_s']:.0f} s, compile {s['compile_s']:.0f} s)", flush=True)
     return {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {"config": cfg.to_dict()}
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def stop_on_sigterm() -> None:
+    """`timeout` sends SIGTERM: raise KeyboardInterrupt instead, so evaluations keep the conditions they finished."""
+    signal.signal(signal.SIGTERM, _interrupt)
+
+
+def run_main(main, kept: str) -> None:
+    """A script's entry point: SIGTERM / Ctrl-C end it with exit status 130 and a line saying what was kept."""
+    stop_on_sigterm()
+    try:
+        main()
+    except KeyboardInterrupt:
+        print(f"interrupted: {kept}", file=sys.stderr, flush=True)
+        raise SystemExit(130) from None
+
+
+@contextlib.contextmanager
+def condition_cache(path: Path | None, key: dict[str, Any]) -> Iterator[dict[str, Any]]:
+    """A dict of finished evaluation conditions ({condition: per-seed returns}, for `evaluate_policies(out=…)`),
+    kept in the JSON file `path` (atomically, also when interrupted) so that a stopped device call, or another
+    process, need not evaluate them again. `key` (run, episodes, seed, attack budget, condition list) must match
+    the file's, else it is a clear error; the file also records where each of its conditions was computed.
+
+    path None: a plain dict, nothing kept."""
+    if path is None:
+        yield {}
+        return
+    path = Path(path)
+    doc = {"key": key, "conditions": {}, "computed_on": []}
+    if path.is_file():
+        try:
+            doc = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"error: the evaluation cache {path} is not valid JSON ({e}); remove it") from None
+        if doc.get("key") != key:
+            raise SystemExit(f"error: the evaluation cache {path} was made with other settings: {doc.get('key')}")
+    conds = doc["conditions"]
+    before = set(conds)
+    try:
+        yield conds
+    finally:
+        if set(conds) != before:
+            v = versions()
+            doc["computed_on"].append({"conditions": sorted(set(conds) - before), "devices": v["devices"],
+                                       "jax": v.get("jax"), "command": command(None, Path(sys.argv[0]).name)})
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(doc, indent=1))
+            os.replace(tmp, path)
+
+
+def cache_devices(paths: list[Path]) -> list[str]:
+    """The devices that computed the conditions kept in these evaluation caches (in order, without repeats)."""
+    seen: list[str] = []
+    for p in paths:
+        if Path(p).is_file():
+            for c in json.loads(Path(p).read_text()).get("computed_on", []):
+                seen += [d for d in c["devices"] if d not in seen]
+    return seen

@@ -11,7 +11,10 @@ seed's deployed policy is evaluated with `reforma_jax.evaluate` on the same --ep
 numbers across methods): for each α = --alphas × α_train > 0 the strongest of --adv-seeds fresh adversaries trained
 against the frozen policy at that α (--adv-iters × --adv-envs × 32 env steps each); α = 0 is the undisturbed
 return (NR-MDP mixing with α = 0 executes a^p exactly). --budget-s stops starting new tasks; --previous keeps the
-tasks of an earlier result (same settings), so a second call can add the other task. Writes
+tasks of an earlier result (same settings), so a second call can add the other task. --parts DIR keeps each run's
+finished conditions in DIR/<run dir name>.json as they finish (also when interrupted): processes that each evaluate
+one run fill it side by side, a stopped call resumes at the next α, and a last call with every run and the same
+--parts only merges (it evaluates nothing that is there, and reports the devices that computed it). Writes
 `fig3_alpha_sweep.{json,md,png}` to --out and prints the table last.
 """
 
@@ -60,6 +63,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--adv-iters", type=int, default=None)
     ap.add_argument("--adv-envs", type=int, default=None)
     ap.add_argument("--previous", default=None, help="an earlier fig3_alpha_sweep.json whose tasks are kept")
+    ap.add_argument("--parts", default=None, metavar="DIR", help="keep each run's finished conditions here (resume)")
     ap.add_argument("--budget-s", type=float, default=1e9, help="start no new task past this wall time")
     ap.add_argument("--out", default="experiments/results")
     return ap
@@ -99,6 +103,7 @@ def main(argv: list[str] | None = None) -> dict:
         for task in args.tasks.split(","):
             plan[task] = [(m, None, None) for m in args.methods.split(",")]
     learned = [(f"learned@{a:g}", a) for a in alphas if a > 0]
+    caches: list[Path] = []
     for task, runs in plan.items():
         if task in res["tasks"]:
             continue
@@ -113,8 +118,14 @@ def main(argv: list[str] | None = None) -> dict:
             if run_dir is None:
                 run_dir, training = _train(args, task, method)
             cfg, policies = evaluate.load_run(run_dir)
-            per = evaluate.evaluate_policies(cfg.task_config(), policies, episodes=args.episodes, seed=args.eval_seed,
-                                             fixed=("none",), learned=learned, budget=budget)
+            cache = Path(args.parts) / f"{run_dir.name}.json" if args.parts else None
+            key = {"run": run_dir.name, "task": cfg.task, "method": cfg.method, "controller": cfg.controller,
+                   "seeds": cfg.seeds, **settings}
+            with common.condition_cache(cache, key) as per:
+                evaluate.evaluate_policies(cfg.task_config(), policies, episodes=args.episodes, seed=args.eval_seed,
+                                           fixed=("none",), learned=learned, budget=budget, out=per)
+            if cache:
+                caches.append(cache)
             names = [("none" if a == 0 else f"learned@{a:g}") for a in alphas]
             per_seed = np.array([per[n] for n in names])  # [alphas, seeds]
             entry["runs"][cfg.method] = {
@@ -127,11 +138,22 @@ def main(argv: list[str] | None = None) -> dict:
                   + f" ({time.perf_counter() - t1:.0f} s)", flush=True)
         res["tasks"][task] = entry
         res["wall_s"] = time.perf_counter() - t0
+        res["evaluated_on"] = _devices(prev, caches)
         write(res, out)
     res["wall_s"] = time.perf_counter() - t0
+    res["evaluated_on"] = _devices(prev, caches)
     write(res, out)
     print("\n" + markdown(res))
     return res
+
+
+def _devices(prev: dict | None, caches: list[Path]) -> list[str]:
+    """Where the numbers were computed: the kept result's devices, plus the caches' (they record every condition
+    they hold, this process's too) or, without caches, this process's."""
+    seen = list((prev or {}).get("evaluated_on", []))
+    for d in common.cache_devices(caches) if caches else versions()["devices"]:
+        seen += [d] if d not in seen else []
+    return seen
 
 
 def write(res: dict, out: Path) -> None:
@@ -144,7 +166,8 @@ def write(res: dict, out: Path) -> None:
 def header(res: dict) -> str:
     s = res["settings"]
     b = s["attack_budget"]
-    return (f"# Fig. 3: REFORMA vs REFORMA-n across α\n\n`{res['command']}` on {res['versions']['devices'][0]}; "
+    return (f"# Fig. 3: REFORMA vs REFORMA-n across α\n\n`{res['command']}`; evaluated on "
+            f"{', '.join(res.get('evaluated_on') or res['versions']['devices'][:1])}; "
             f"{s['episodes']} evaluation episodes per seed (the same for every method); learned adversary at each α: "
             f"strongest of {b['seeds']} fresh seeds, {b['env_steps_per_adversary']:,} env steps each; α = 0 is the "
             f"undisturbed return. Training range of α: [0, {s['train_range'][1]:g}] (α_train = "
@@ -198,4 +221,4 @@ def plot(res: dict, path: str | Path) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    common.run_main(main, "the finished conditions are kept in --parts (if given)")

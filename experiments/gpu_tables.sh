@@ -13,16 +13,20 @@
 #   train  paper_tables.py train --resume: continues a stopped run from its checkpoint, skips a finished one
 #   eval   paper_tables.py evaluate --previous WORK/parts: keeps the conditions an earlier (stopped) part holds
 #   fig4   fig4_latent.py on the trained REFORMA run (skipped once WORK/figs/fig4_latent_TASK.json exists)
-#   fig3   fig3_alpha_sweep.py on the kept reforma and reforma-n runs of the tasks (comma-separated) (resumes per task)
+#   fig3   fig3_alpha_sweep.py on the kept runs of TASK (hover or gate) and METHODS (reforma,reforma-n) into
+#          WORK/figs/fig3_TASK_METHODS/; every α's result is kept in WORK/figs/fig3_parts/ as it finishes (chains
+#          side by side fill it; merge: fig3_alpha_sweep.py --runs <all four runs> --parts X/figs/fig3_parts)
 #   table4 table4_herd.py (hover) on the herd sizes METHODS (e.g. 5 or 10,20) into WORK/figs/table4_m<sizes>/,
-#          reusing the table's ROLAH run for m = 10, k = 30 % (resumes per configuration; merge the parts with
-#          table4_herd.py --previous …/table4_hover.json … --budget-s 0)
+#          reusing the table's ROLAH run for m = 10, k = 30 % (training resumes from its checkpoint, evaluation
+#          from its cache in WORK/table4; merge the parts with table4_herd.py --previous …/table4_hover.json …
+#          --budget-s 0)
 # Default JOBS: for each of TASKS one chain per method of METHODS: train+eval.
 #
 # Everything is written under WORK (default /tmp/gpu_tables, kept while the machine stays warm) and packed, without
 # checkpoints, into the one file OUT/tables.tgz at the end: the device tool returns only a limited number of files.
-# SEED_RUNS / SEED_PARTS: directories of kept runs / parts (e.g. committed ones) copied into WORK first, where WORK
-# lacks them. Compiled programs are cached in WORK/jaxcache across processes and calls.
+# SEED_RUNS / SEED_PARTS / SEED_FIGS / SEED_TABLE4: directories of kept runs / parts / figs / Table IV runs (e.g.
+# committed ones, or an earlier call's tables.tgz unpacked into the checkout) copied into WORK first, where WORK
+# lacks them: a call that lands on a fresh machine resumes from them. Compiled programs are cached in WORK/jaxcache across processes and calls.
 # Keep to 3–4 processes per call where REFORMA trains (10 processes made its compiles take 240 s + 140 s).
 #
 # Knobs (environment): TASKS ("hover gate"), METHODS ("ppo rarl rolah reforma reforma-n"), CONTROLLER (parity),
@@ -42,6 +46,8 @@ common=(--controller "$ctrl" --seeds "${SEEDS:-10}" --steps "${STEPS:-2e7}" --ad
 mkdir -p "$out" "$work/logs" "$work/parts" "$work/runs" "$work/figs" "$JAX_COMPILATION_CACHE_DIR"
 [ -n "${SEED_RUNS:-}" ] && cp -rn "$SEED_RUNS"/. "$work/runs/"
 [ -n "${SEED_PARTS:-}" ] && cp -n "$SEED_PARTS"/*.json "$work/parts/" 2>/dev/null
+[ -n "${SEED_FIGS:-}" ] && cp -rn "$SEED_FIGS"/. "$work/figs/"
+[ -n "${SEED_TABLE4:-}" ] && mkdir -p "$work/table4" && cp -rn "$SEED_TABLE4"/. "$work/table4/"
 end=$(( $(date +%s) + ${LIMIT_S:-580} ))
 left() { echo $(( end - $(date +%s) )); }
 table() { [ "$1" = hover ] && echo table2_hover || echo table3_gate; }
@@ -63,17 +69,16 @@ step() {  # STAGE TASK METHODS
     fig4) [ -f "$work/figs/fig4_latent_$t.json" ] && { echo "fig4 $t: done before"; return 0; }
           timeout -s TERM -k 30 "$(left)" python experiments/fig4_latent.py --run "$work/train/${name}_$m" \
             --out "$work/figs" ${FIG_EXTRA:-} ;;
-    fig3) local runs=() prev=()
-          for tt in ${t//,/ }; do runs+=("$work/runs/$(table "$tt")_reforma" "$work/runs/$(table "$tt")_reforma-n"); done
-          [ -f "$work/figs/fig3_alpha_sweep.json" ] && prev=(--previous "$work/figs/fig3_alpha_sweep.json")
-          timeout -s TERM -k 30 "$(left)" python experiments/fig3_alpha_sweep.py --runs "${runs[@]}" "${prev[@]}" \
-            --budget-s "$(( $(left) - 200 ))" --out "$work/figs" ${FIG_EXTRA:-} ;;
+    fig3) local runs=() dst="$work/figs/fig3_${t}_${m//,/_}"
+          for mm in ${m//,/ }; do runs+=("$work/runs/${name}_$mm"); done
+          timeout -s TERM -k 30 "$(left)" python experiments/fig3_alpha_sweep.py --runs "${runs[@]}" \
+            --parts "$work/figs/fig3_parts" --out "$dst" ${FIG_EXTRA:-} ;;
     table4) local dst="$work/figs/table4_m${m//,/_}" prev=()
           mkdir -p "$work/table4"
           [ -d "$work/runs/table2_hover_rolah" ] && [ ! -d "$work/table4/hover_rolah_m10_k3" ] &&
             cp -r "$work/runs/table2_hover_rolah" "$work/table4/hover_rolah_m10_k3"
           [ -f "$dst/table4_hover.json" ] && prev=(--previous "$dst/table4_hover.json")
-          timeout -s TERM -k 30 "$(left)" python experiments/table4_herd.py --herd-sizes "$m" --seeds "${SEEDS:-10}" \
+          timeout -s INT -k 60 "$(left)" python experiments/table4_herd.py --herd-sizes "$m" --seeds "${SEEDS:-10}" \
             --steps "${STEPS:-2e7}" --runs "$work/table4" "${prev[@]}" --budget-s "$(( $(left) - 240 ))" \
             --out "$dst" ${FIG_EXTRA:-} ;;
     *) echo "unknown stage $stage"; return 2 ;;
@@ -98,5 +103,6 @@ rc=0
 for p in "${pids[@]}"; do wait "$p" || rc=$?; done
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv 2>/dev/null
 for f in "$work"/logs/*.log; do echo "--- $f"; grep -v "import warp\|mujoco_warp" "$f" | tail -n 6; done
-tar czf "$out/tables.tgz" -C "$work" logs parts runs figs
+mkdir -p "$work/table4"
+tar czf "$out/tables.tgz" --exclude='checkpoints*' -C "$work" logs parts runs figs table4
 exit $rc

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import signal
 import time
 from itertools import combinations
 from pathlib import Path
@@ -246,10 +245,6 @@ def significance_md(res: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("stage", choices=("all", "train", "evaluate", "table"))
@@ -278,7 +273,7 @@ def main() -> None:
     args = ap.parse_args()
     # `timeout`: evaluation keeps what finished (a part marks itself interrupted); training wants SIGINT (`timeout -s
     # INT`), which finishes the running chunk and saves a checkpoint
-    signal.signal(signal.SIGTERM, _interrupt)
+    common.stop_on_sigterm()
     work = Path(args.work)
     runs = Path(args.runs or args.keep or work)
     if args.stage in ("all", "train") and not train_methods(args, Path(args.keep or work)):

@@ -112,11 +112,15 @@ def main(argv: list[str] | None = None) -> dict:
             s = {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {"config": cfg.to_dict()}
             print(f"m = {m}, k = {k_spec} ({cfg.worst_k}): reusing {run_dir}", flush=True)
         else:
-            s = common.train_fresh(cfg, run_dir, f"ROLAH m = {m}, k = {cfg.worst_k}")
+            s = common.train_fresh(cfg, run_dir, f"ROLAH m = {m}, k = {cfg.worst_k}", resume=True)
+            if s["interrupted"]:
+                raise KeyboardInterrupt
         _, policies = evaluate.load_run(run_dir)
-        per = evaluate.evaluate_policies(cfg.task_config(), policies, episodes=args.episodes, seed=args.eval_seed,
-                                         fixed=("none", "noiseX"), learned=[("learned1x", ALPHA_TRAIN)],
-                                         budget=budget)
+        key = {"run": run_dir.name, **settings}
+        with common.condition_cache(run_dir / "table4_eval.json", key) as per:
+            evaluate.evaluate_policies(cfg.task_config(), policies, episodes=args.episodes, seed=args.eval_seed,
+                                       fixed=("none", "noiseX"), learned=[("learned1x", ALPHA_TRAIN)],
+                                       budget=budget, out=per)
         summ = evaluate.summarize(per, ["learned1x"])
         res["configs"].append({
             "herd_size": m, "worst_k": k_spec, "k": cfg.worst_k, "num_envs": cfg.num_envs, "run_dir": str(run_dir),
@@ -168,4 +172,5 @@ def markdown(res: dict) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    common.run_main(main, "finished configurations are in --out; a stopped one resumes from its checkpoint and "
+                          "evaluation cache in --runs")

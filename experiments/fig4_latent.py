@@ -123,8 +123,8 @@ def title(res: dict) -> str:
     adv = res["adversary"]
     who = (f"fresh adversary trained at α_train = {adv['alpha']:g}" if adv["kind"] == "fresh"
            else "the run's strongest herd adversary")
-    return (f"{res['task']} / {res['method']}: ẑ_t under an α staircase ({who}); dashed: z_t = μ(e_t, …)"
-            if res.get("has_z") else f"{res['task']} / {res['method']}: ẑ_t under an α staircase ({who})")
+    run = f"{res['task']} / {res['method']}" + (f" ({res['controller']})" if res.get("controller") != "parity" else "")
+    return (f"{run}: ẑ_t under an α staircase ({who})" + ("; dashed: z_t = μ(e_t, …)" if res.get("has_z") else ""))
 
 
 def print_table(res: dict) -> None:

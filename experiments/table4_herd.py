@@ -85,14 +85,20 @@ def main(argv: list[str] | None = None) -> dict:
                 "steps": int(args.steps), "episodes": args.episodes, "eval_seed": args.eval_seed,
                 "alpha_train": ALPHA_TRAIN, "attack_budget": budget.as_dict()}
     done: dict[tuple[int, str], dict] = {}
+    merged: list[dict] = []  # where merged configurations came from
+    evaluated_on: list[str] = []  # the devices that computed the configurations (merged ones: their files')
     for path in args.previous:
         prev = common.load_previous(ap, path, settings)
         if prev:
             done |= {(c["herd_size"], c["worst_k"]): c for c in prev["configs"]}
+            evaluated_on += [d for d in prev.get("evaluated_on", prev["versions"]["devices"]) if d not in evaluated_on]
+            merged.append({"file": path, "command": prev["command"], "wall_s": prev.get("wall_s"),
+                           "configs": [[c["herd_size"], c["worst_k"]] for c in prev["configs"]]})
             print(f"merging {len(prev['configs'])} configuration(s) from {path}", flush=True)
     grid = [(int(m), k.strip()) for m in args.herd_sizes.split(",") for k in args.worst_k.split(",")]
     res = {"table": "table4", "command": common.command(argv, "table4_herd.py"),
-           "versions": versions(), "settings": settings, "configs": [],
+           "versions": versions(), "settings": settings, "configs": [], "evaluated_on": evaluated_on,
+           "merged_from": merged,
            "paper": [{"herd_size": m, "worst_k": k, **dict(zip(CONDITIONS, v, strict=True))}
                      for (m, k), v in PAPER.items()], "skipped": []}
     for m, k_spec in grid:
@@ -104,6 +110,8 @@ def main(argv: list[str] | None = None) -> dict:
             res["skipped"].append({"herd_size": m, "worst_k": k_spec})
             continue
         t1 = time.perf_counter()
+        evaluated_on += [d for d in res["versions"]["devices"] if d not in evaluated_on]
+        res["evaluated_on"] = evaluated_on
         cfg = common.method_config(args.preset, "hover", "rolah", seeds=args.seeds, steps=args.steps,
                                    controller=args.controller, herd_size=m, worst_k=k_spec)
         run_dir = Path(args.runs) / f"hover_rolah_m{m}_k{cfg.worst_k}"
@@ -147,12 +155,16 @@ def write(res: dict, out: Path) -> None:
 def header(res: dict) -> str:
     s = res["settings"]
     b = s["attack_budget"]
-    return (f"# Table IV: ROLAH herd size and worst-k (hover)\n\n`{res['command']}` on "
-            f"{res['versions']['devices'][0]}; {s['seeds']} seeds per configuration, {s['steps']:,} env steps per "
+    return (f"# Table IV: ROLAH herd size and worst-k (hover)\n\n`{res['command']}`; trained and evaluated on "
+            f"{', '.join(res.get('evaluated_on') or res['versions']['devices'][:1])}; {s['seeds']} seeds per "
+            f"configuration, {s['steps']:,} env steps per "
             f"seed ({s['preset']} preset, {s['controller']}); {s['episodes']} evaluation episodes (the same for every "
             f"configuration); learned adversary at α_train = {s['alpha_train']}: strongest of {b['seeds']} fresh "
             f"seeds, {b['env_steps_per_adversary']:,} env steps each. Cells: mean ± std across seeds; (paper) = the "
-            f"paper's Table IV, its learned column at its α_train = 0.01.\n\n")
+            f"paper's Table IV, its learned column at its α_train = 0.01.\n\n"
+            + "".join(f"- merged from `{m['file']}`: `{m['command']}` (its last call: wall {m['wall_s'] or 0:.0f} s; "
+                      f"m, k: {', '.join(f'{a}/{b}' for a, b in m['configs'])})\n" for m in res.get("merged_from", []))
+            + ("\n" if res.get("merged_from") else ""))
 
 
 def markdown(res: dict) -> str:

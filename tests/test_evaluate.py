@@ -2,6 +2,7 @@
 common random numbers across methods, the table/JSON/PNG outputs, and clear errors for bad run dirs."""
 
 import json
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -102,3 +103,38 @@ def test_resume_keeps_earlier_conditions_and_recomputes_the_rest_identically(sui
         assert r["conditions"][name]["per_seed"] == res["runs"][2]["conditions"][name]["per_seed"], name
     with pytest.raises(ValueError, match="episodes"):
         evaluate.evaluate_runs([root / "c"], episodes=4, budget=TINY_BUDGET, log=lambda *_: None, previous=[earlier])
+
+
+def test_condition_cache_keeps_finished_conditions_through_an_interrupt(suite, tmp_path, monkeypatch):
+    """experiments/common.condition_cache (what fig3_alpha_sweep.py and table4_herd.py resume from): an evaluation
+    stopped after its first learned condition keeps what finished on disk; the resumed one evaluates only the rest
+    (a sentinel proves the kept ones are not re-run) and equals an uninterrupted evaluation; the file says where
+    each condition was computed, and a cache of other settings is refused."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    import common
+
+    root, _ = suite
+    cfg, pol = evaluate.load_run(root / "c")
+    kw = dict(episodes=8, budget=TINY_BUDGET, fixed=("none",), learned=[("learned1x", 0.4), ("learned0.5x", 0.2)])
+    path, key = tmp_path / "cache.json", {"run": "c", "episodes": 8}
+
+    def stop(*_):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt), common.condition_cache(path, key) as per:
+        evaluate.evaluate_policies(cfg.task_config(), pol, log=stop, out=per, **kw)
+    kept = json.loads(path.read_text())
+    assert set(kept["conditions"]) == {"none", "learned1x", "learned1x:per_adversary"}
+    kept["conditions"]["none"] = [0.5, 0.5]
+    path.write_text(json.dumps(kept))
+    with common.condition_cache(path, key) as per:
+        evaluate.evaluate_policies(cfg.task_config(), pol, log=lambda *_: None, out=per, **kw)
+    full = evaluate.evaluate_policies(cfg.task_config(), pol, log=lambda *_: None, **kw)
+    done = json.loads(path.read_text())
+    assert done["conditions"]["none"] == [0.5, 0.5]
+    for name in ("learned1x", "learned0.5x"):
+        assert done["conditions"][name] == full[name], name
+    assert [c["conditions"] for c in done["computed_on"]][1] == ["learned0.5x", "learned0.5x:per_adversary"]
+    assert common.cache_devices([path]) == [d.device_kind for d in jax.devices()]
+    with pytest.raises(SystemExit, match="other settings"), common.condition_cache(path, {**key, "episodes": 4}):
+        pass

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reforma_jax import checkpoint, tasks, train
+from reforma_jax import checkpoint, latent, tasks, train
 from reforma_jax.config import build_config
 from reforma_jax.policy import Policy, act, act_fn, load_policy
 from reforma_jax.rl import networks, ppo, rma, rollout
@@ -196,3 +196,10 @@ def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
     ret = jax.jit(lambda k: rollout.episode_returns(env, act_fn(policy), k))(keys)
     assert float(jnp.mean(ret)) == pytest.approx(s["normalized_return_per_seed"][0], abs=1e-5)
+    # the phase-2 diagnostics the tables print (latent.latent_diagnostics): one row per seed, on held-out episodes
+    lat = latent.latent_diagnostics(cfg, d, episodes=16, warmup=5)
+    assert len(lat["per_seed"]) == cfg.seeds and lat["episodes"] == 16
+    for r in lat["per_seed"]:
+        assert np.isfinite(r["mse"]) and r["mse"] > 0 and r["z_var"] > 0, r
+        assert all(np.isnan(r[k]) or -1 <= r[k] <= 1 for k in ("spearman", "spearman_privileged_z")), r
+    assert lat["mse_mean"] == pytest.approx(np.mean([r["mse"] for r in lat["per_seed"]]))

@@ -143,11 +143,16 @@ def condition_cache(path: Path | None, key: dict[str, Any]) -> Iterator[dict[str
             os.replace(tmp, path)
 
 
+def union(seen: list[str], more: list[str]) -> list[str]:
+    """`seen` followed by what `more` adds (in order, without repeats): device lists of merged results."""
+    return seen + [d for d in dict.fromkeys(more) if d not in seen]
+
+
 def cache_devices(paths: list[Path]) -> list[str]:
     """The devices that computed the conditions kept in these evaluation caches (in order, without repeats)."""
     seen: list[str] = []
     for p in paths:
         if Path(p).is_file():
             for c in json.loads(Path(p).read_text()).get("computed_on", []):
-                seen += [d for d in c["devices"] if d not in seen]
+                seen = union(seen, c["devices"])
     return seen

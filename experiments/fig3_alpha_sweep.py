@@ -150,10 +150,8 @@ def main(argv: list[str] | None = None) -> dict:
 def _devices(prev: dict | None, caches: list[Path]) -> list[str]:
     """Where the numbers were computed: the kept result's devices, plus the caches' (they record every condition
     they hold, this process's too) or, without caches, this process's."""
-    seen = list((prev or {}).get("evaluated_on", []))
-    for d in common.cache_devices(caches) if caches else versions()["devices"]:
-        seen += [d] if d not in seen else []
-    return seen
+    return common.union(list((prev or {}).get("evaluated_on", [])),
+                        common.cache_devices(caches) if caches else versions()["devices"])
 
 
 def write(res: dict, out: Path) -> None:

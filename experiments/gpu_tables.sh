@@ -26,7 +26,8 @@
 # checkpoints, into the one file OUT/tables.tgz at the end: the device tool returns only a limited number of files.
 # SEED_RUNS / SEED_PARTS / SEED_FIGS / SEED_TABLE4: directories of kept runs / parts / figs / Table IV runs (e.g.
 # committed ones, or an earlier call's tables.tgz unpacked into the checkout) copied into WORK first, where WORK
-# lacks them: a call that lands on a fresh machine resumes from them. Compiled programs are cached in WORK/jaxcache across processes and calls.
+# lacks them: a call that lands on a fresh machine resumes from them. Compiled programs are cached in WORK/jaxcache
+# across processes and calls.
 # Keep to 3–4 processes per call where REFORMA trains (10 processes made its compiles take 240 s + 140 s).
 #
 # Knobs (environment): TASKS ("hover gate"), METHODS ("ppo rarl rolah reforma reforma-n"), CONTROLLER (parity),

@@ -86,12 +86,12 @@ def main(argv: list[str] | None = None) -> dict:
                 "alpha_train": ALPHA_TRAIN, "attack_budget": budget.as_dict()}
     done: dict[tuple[int, str], dict] = {}
     merged: list[dict] = []  # where merged configurations came from
-    evaluated_on: list[str] = []  # the devices that computed the configurations (merged ones: their files')
+    evaluated_on: list[str] = []  # the devices that evaluated the configurations (merged ones: their files')
     for path in args.previous:
         prev = common.load_previous(ap, path, settings)
         if prev:
             done |= {(c["herd_size"], c["worst_k"]): c for c in prev["configs"]}
-            evaluated_on += [d for d in prev.get("evaluated_on", prev["versions"]["devices"]) if d not in evaluated_on]
+            evaluated_on = common.union(evaluated_on, prev.get("evaluated_on", prev["versions"]["devices"]))
             merged.append({"file": path, "command": prev["command"], "wall_s": prev.get("wall_s"),
                            "configs": [[c["herd_size"], c["worst_k"]] for c in prev["configs"]]})
             print(f"merging {len(prev['configs'])} configuration(s) from {path}", flush=True)
@@ -110,8 +110,6 @@ def main(argv: list[str] | None = None) -> dict:
             res["skipped"].append({"herd_size": m, "worst_k": k_spec})
             continue
         t1 = time.perf_counter()
-        evaluated_on += [d for d in res["versions"]["devices"] if d not in evaluated_on]
-        res["evaluated_on"] = evaluated_on
         cfg = common.method_config(args.preset, "hover", "rolah", seeds=args.seeds, steps=args.steps,
                                    controller=args.controller, herd_size=m, worst_k=k_spec)
         run_dir = Path(args.runs) / f"hover_rolah_m{m}_k{cfg.worst_k}"
@@ -124,11 +122,12 @@ def main(argv: list[str] | None = None) -> dict:
             if s["interrupted"]:
                 raise KeyboardInterrupt
         _, policies = evaluate.load_run(run_dir)
-        key = {"run": run_dir.name, **settings}
-        with common.condition_cache(run_dir / "table4_eval.json", key) as per:
+        key, cache = {"run": run_dir.name, **settings}, run_dir / "table4_eval.json"
+        with common.condition_cache(cache, key) as per:
             evaluate.evaluate_policies(cfg.task_config(), policies, episodes=args.episodes, seed=args.eval_seed,
                                        fixed=("none", "noiseX"), learned=[("learned1x", ALPHA_TRAIN)],
                                        budget=budget, out=per)
+        res["evaluated_on"] = evaluated_on = common.union(evaluated_on, common.cache_devices([cache]))
         summ = evaluate.summarize(per, ["learned1x"])
         res["configs"].append({
             "herd_size": m, "worst_k": k_spec, "k": cfg.worst_k, "num_envs": cfg.num_envs, "run_dir": str(run_dir),
@@ -155,7 +154,7 @@ def write(res: dict, out: Path) -> None:
 def header(res: dict) -> str:
     s = res["settings"]
     b = s["attack_budget"]
-    return (f"# Table IV: ROLAH herd size and worst-k (hover)\n\n`{res['command']}`; trained and evaluated on "
+    return (f"# Table IV: ROLAH herd size and worst-k (hover)\n\n`{res['command']}`; evaluated on "
             f"{', '.join(res.get('evaluated_on') or res['versions']['devices'][:1])}; {s['seeds']} seeds per "
             f"configuration, {s['steps']:,} env steps per "
             f"seed ({s['preset']} preset, {s['controller']}); {s['episodes']} evaluation episodes (the same for every "

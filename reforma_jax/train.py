@@ -422,7 +422,10 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     summary.update({
         "normalized_return_mean": float(per_seed.mean()), "normalized_return_std": float(per_seed.std()),
         "normalized_return_per_seed": per_seed.tolist(), "deployed": "phase2" in summary or not cfg.is_reforma,
-        "env_steps_per_seed": summary.get("phase1", {}).get("env_steps_per_seed"),
+        # phase 1's protagonist steps (from its last checkpoint when an earlier process finished phase 1)
+        "env_steps_per_seed": summary["phase1"]["env_steps_per_seed"] if "phase1" in summary
+        else checkpoint.latest_step(ckpt1) * cfg.steps_per_iter,
+        "adapt_env_steps_per_seed": summary["phase2"]["env_steps_per_seed"] if "phase2" in summary else 0,
         "wall_s": time.perf_counter() - t_start,
         "compile_s": sum(summary[p]["compile_s"] for p in ("phase1", "phase2") if p in summary),
         "train_s": sum(summary[p]["train_s"] for p in ("phase1", "phase2") if p in summary),

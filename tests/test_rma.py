@@ -184,6 +184,9 @@ def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
     assert checkpoint.latest_step(d / "checkpoints_phase2") == 2 * cfg.iters_per_chunk
     s = train.run(cfg, d, progress=False, resume=True)  # continues phase 2 to the end (phase 1 resume: test_train)
     assert not s["interrupted"] and s["deployed"] and "phase1" not in s
+    # the summary still counts phase 1's steps (from its checkpoint) and all of phase 2's
+    assert s["env_steps_per_seed"] == cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter
+    assert s["adapt_env_steps_per_seed"] == cfg.adapt_iters * cfg.steps_per_iter
     rows = [json.loads(r) for r in (d / "metrics_phase2.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in rows] == list(range(1, cfg.adapt_iters + 1))
     mse = [r["mse"] for r in rows]

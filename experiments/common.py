@@ -6,17 +6,16 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import shutil
 import signal
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 from reforma_jax import checkpoint, evaluate, train
 from reforma_jax.config import TrainConfig, build_config
-from reforma_jax.runlog import versions
+from reforma_jax.runlog import versions, write_json
 
 
 def parse(ap: argparse.ArgumentParser, argv: list[str] | None,
@@ -109,15 +108,17 @@ def run_main(main, kept: str) -> None:
 
 
 @contextlib.contextmanager
-def condition_cache(path: Path | None, key: dict[str, Any]) -> Iterator[dict[str, Any]]:
-    """A dict of finished evaluation conditions ({condition: per-seed returns}, for `evaluate_policies(out=…)`),
-    kept in the JSON file `path` (atomically, also when interrupted) so that a stopped device call, or another
-    process, need not evaluate them again. `key` (run, episodes, seed, attack budget, condition list) must match
-    the file's, else it is a clear error; the file also records where each of its conditions was computed.
+def condition_cache(path: Path | None, key: dict[str, Any]) -> Iterator[tuple[dict[str, Any], Callable[[], None]]]:
+    """(conditions, save): a dict of finished evaluation conditions ({condition: per-seed returns}, for
+    `evaluate_policies(out=conditions, on_condition=save)`), kept in the JSON file `path` (atomically: by `save()`
+    after every condition, since a process killed while the GPU is busy runs no handler, and again on leaving) so
+    that a stopped device call, or another process, need not evaluate them again. `key` (run, episodes, seed,
+    attack budget, condition list) must match the file's, else it is a clear error; the file also records where
+    each of its conditions was computed.
 
     path None: a plain dict, nothing kept."""
     if path is None:
-        yield {}
+        yield {}, lambda: None
         return
     path = Path(path)
     doc = {"key": key, "conditions": {}, "computed_on": []}
@@ -130,17 +131,21 @@ def condition_cache(path: Path | None, key: dict[str, Any]) -> Iterator[dict[str
             raise SystemExit(f"error: the evaluation cache {path} was made with other settings: {doc.get('key')}")
     conds = doc["conditions"]
     before = set(conds)
-    try:
-        yield conds
-    finally:
+    v = versions()
+    stamp = {"conditions": [], "devices": v["devices"], "jax": v.get("jax"),
+             "command": command(None, Path(sys.argv[0]).name)}
+
+    def save() -> None:
         if set(conds) != before:
-            v = versions()
-            doc["computed_on"].append({"conditions": sorted(set(conds) - before), "devices": v["devices"],
-                                       "jax": v.get("jax"), "command": command(None, Path(sys.argv[0]).name)})
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(doc, indent=1))
-            os.replace(tmp, path)
+            stamp["conditions"] = sorted(set(conds) - before)
+            if stamp not in doc["computed_on"]:
+                doc["computed_on"].append(stamp)
+            write_json(path, doc, indent=1)
+
+    try:
+        yield conds, save
+    finally:
+        save()
 
 
 def union(seen: list[str], more: list[str]) -> list[str]:

@@ -121,9 +121,10 @@ def main(argv: list[str] | None = None) -> dict:
             cache = Path(args.parts) / f"{run_dir.name}.json" if args.parts else None
             key = {"run": run_dir.name, "task": cfg.task, "method": cfg.method, "controller": cfg.controller,
                    "seeds": cfg.seeds, **settings}
-            with common.condition_cache(cache, key) as per:
+            with common.condition_cache(cache, key) as (per, save):
                 evaluate.evaluate_policies(cfg.task_config(), policies, episodes=args.episodes, seed=args.eval_seed,
-                                           fixed=("none",), learned=learned, budget=budget, out=per)
+                                           fixed=("none",), learned=learned, budget=budget, out=per,
+                                           on_condition=save)
             if cache:
                 caches.append(cache)
             names = [("none" if a == 0 else f"learned@{a:g}") for a in alphas]

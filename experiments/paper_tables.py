@@ -35,7 +35,7 @@ from scipy import stats
 
 from reforma_jax import evaluate
 from reforma_jax.latent import latent_diagnostics
-from reforma_jax.runlog import versions
+from reforma_jax.runlog import versions, write_json
 
 import common
 
@@ -119,10 +119,16 @@ def _budget(args) -> evaluate.AttackBudget:
     return evaluate.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs)
 
 
-def evaluate_methods(args, runs: Path) -> dict[str, Any]:
+def evaluate_methods(args, runs: Path, part: Path | None = None) -> dict[str, Any]:
     """One part: the suite on the given methods' runs (common random numbers: the episodes and adversary seeds
-    depend on the evaluation seed only)."""
+    depend on the evaluation seed only). `part`: rewritten (atomically) after every condition, so a call killed
+    while the GPU computes loses at most the condition it was on."""
     t0 = time.perf_counter()
+
+    def stamped(res: dict[str, Any]) -> dict[str, Any]:
+        return res | {"command": common.command(None, "paper_tables.py"), "versions": versions(),
+                      "wall_s": time.perf_counter() - t0}
+
     name = table_name(args.task, args.controller)
     dirs = [runs / f"{name}_{m}" for m in _methods(args.methods)]
     previous = []
@@ -132,11 +138,11 @@ def evaluate_methods(args, runs: Path) -> dict[str, Any]:
         previous = [p for p in map(evaluate.read_result, files)
                     if p.get("task") == args.task and p.get("controller") == args.controller]
     try:
-        res = evaluate.evaluate_runs(dirs, episodes=args.episodes, budget=_budget(args), previous=previous)
+        res = evaluate.evaluate_runs(dirs, episodes=args.episodes, budget=_budget(args), previous=previous,
+                                     save=(lambda r: write_json(part, stamped(r))) if part else None)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    return res | {"command": common.command(None, "paper_tables.py"), "versions": versions(),
-                  "wall_s": time.perf_counter() - t0}
+    return stamped(res)
 
 
 def significance(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -279,10 +285,9 @@ def main() -> None:
     if args.stage in ("all", "train") and not train_methods(args, Path(args.keep or work)):
         raise SystemExit(3)  # not all trained: no evaluation
     if args.stage == "evaluate":
-        part = evaluate_methods(args, runs)
         path = Path(args.part or (runs / "parts" / f"{args.methods.replace(',', '_')}.json"))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(part, indent=2))
+        part = evaluate_methods(args, runs, path)
+        write_json(path, part)
         print(evaluate.markdown(part))
     if args.stage == "all":
         make_table(args, runs, [evaluate_methods(args, runs)], Path(args.out))

@@ -123,10 +123,10 @@ def main(argv: list[str] | None = None) -> dict:
                 raise KeyboardInterrupt
         _, policies = evaluate.load_run(run_dir)
         key, cache = {"run": run_dir.name, **settings}, run_dir / "table4_eval.json"
-        with common.condition_cache(cache, key) as per:
+        with common.condition_cache(cache, key) as (per, save):
             evaluate.evaluate_policies(cfg.task_config(), policies, episodes=args.episodes, seed=args.eval_seed,
                                        fixed=("none", "noiseX"), learned=[("learned1x", ALPHA_TRAIN)],
-                                       budget=budget, out=per)
+                                       budget=budget, out=per, on_condition=save)
         res["evaluated_on"] = evaluated_on = common.union(evaluated_on, common.cache_devices([cache]))
         summ = evaluate.summarize(per, ["learned1x"])
         res["configs"].append({

@@ -23,6 +23,7 @@ import functools
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +35,7 @@ from reforma_jax import checkpoint, tasks
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
 from reforma_jax.policy import Policy, act_fn, load_policy
 from reforma_jax.rl import attack, ppo, rollout
+from reforma_jax.runlog import write_json
 from reforma_jax.treeutil import stack
 
 FIXED = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ")
@@ -116,20 +118,25 @@ def _programs(task_cfg: tasks.TaskConfig, history_len: int, episodes: int, seed:
 def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
                       fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
                       budget: AttackBudget = AttackBudget(), log=print,
-                      out: dict[str, list[float]] | None = None) -> dict[str, list[float]]:
+                      out: dict[str, list[float]] | None = None,
+                      on_condition: Callable[[], None] | None = None) -> dict[str, list[float]]:
     """{condition: mean normalized return per policy seed} for stacked `policies` [S].
 
     The env is the task with α from each condition (not a training range) and the history the policy reads;
     neither changes the episodes' draws, so every method sees the same drones, starts and noise. Results go into
-    `out` as each condition finishes (pass a dict to keep them if the evaluation is interrupted). Conditions
-    already in `out` are not evaluated again (a resumed evaluation); the adversary seeds of a learned condition
-    depend on its position j in `learned`, so a resume passes the same list."""
+    `out` as each condition finishes (pass a dict to keep them if the evaluation is interrupted), and
+    `on_condition()` is called then (to write them to disk: a process killed while the GPU is busy never sees
+    its SIGTERM, so what is kept must already be saved). Conditions already in `out` are not evaluated again (a
+    resumed evaluation); the adversary seeds of a learned condition depend on its position j in `learned`, so a
+    resume passes the same list."""
+    done = on_condition or (lambda: None)
     clean, strongest = _programs(task_cfg, policies.history_len, episodes, seed, budget)
     n_seeds = jax.tree.leaves(policies)[0].shape[0]
     out = {} if out is None else out
     for name in fixed:
         if name not in out:
             out[name] = np.asarray(clean(policies, tasks.Disturbance.parse(name))).tolist()
+            done()
     if learned:
         cfg = ppo.PPOConfig(num_minibatches=budget.minibatches)
         for j, (name, alpha) in enumerate(learned):
@@ -142,6 +149,7 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
             per_adv = np.asarray(strongest(policies, fresh, k.reshape(n_seeds, budget.seeds, -1), jnp.float32(alpha)))
             out[name] = per_adv.min(axis=1).tolist()  # the strongest adversary seed counts
             out[name + ":per_adversary"] = per_adv.tolist()
+            done()
             log(f"  {name} (α = {alpha:g}): {per_adv.min(axis=1).mean():.3f} ({time.perf_counter() - t0:.0f} s)")
     return out
 
@@ -170,12 +178,14 @@ def summarize(per_cond: dict[str, list[float]], learned_main: list[str]) -> dict
 def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int = 12345, task: str | None = None,
                   learned: bool = True, literal: bool = True, budget: AttackBudget = AttackBudget(),
                   alpha_train: float = ALPHA_TRAIN, log=print,
-                  previous: list[dict[str, Any]] = ()) -> dict[str, Any]:
+                  previous: list[dict[str, Any]] = (),
+                  save: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Evaluate several runs (e.g. one per method) on the same episodes → the suite's result dict.
 
     `previous`: earlier results of this function (e.g. an interrupted evaluation) made with the same episodes,
     seed, α_train and budget; the conditions they hold for a run (matched by the run directory's name) are kept
-    and only the others are evaluated."""
+    and only the others are evaluated. `save(result so far)` is called after every condition (marked
+    interrupted until the end), so a caller can keep it on disk; it is a valid `previous`."""
     loaded = [(Path(d), *load_run(d)) for d in run_dirs]
     task_names = {task or c.task for _, c, _ in loaded}
     controllers = {c.controller for _, c, _ in loaded}
@@ -198,7 +208,26 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
                                         "runs": sorted(Path(r["run_dir"]).name for r in e["runs"])})]
     # α_train first, then the other multiples, then the paper's literal α: an interrupted run keeps the main rows
     order = [conds[i] for i in (1, 0, 2) if i < len(conds)] + conds[3:]
-    for run_dir, cfg, policies in loaded:
+    rank = {n: i for i, n in enumerate([*FIXED, *(n for n, _ in conds)])}  # the table's order, not the run's
+
+    def record(run_dir: Path, cfg: TrainConfig, policies: Policy, per: dict[str, list[float]], seconds: float,
+               complete: bool) -> dict[str, Any]:
+        ordered = dict(sorted(per.items(), key=lambda kv: (rank.get(kv[0].split(":")[0], len(rank)), kv[0])))
+        return {"run_dir": str(run_dir), "method": cfg.method, "seeds": jax.tree.leaves(policies)[0].shape[0],
+                **summarize(ordered, learned_main),
+                "per_adversary": {k: v for k, v in ordered.items() if k.endswith(":per_adversary")},
+                "seconds": seconds, "complete": complete,
+                "kept_conditions": len([k for k in kept.get(run_dir.name, {}) if ":" not in k])}
+
+    def untouched(rest: list) -> list[dict[str, Any]]:  # runs not evaluated (yet): what earlier results hold
+        return [record(d, c, p, dict(kept[d.name]), 0.0, False) for d, c, p in rest if kept.get(d.name)]
+
+    def snapshot(i: int, per: dict[str, list[float]], t0: float) -> None:  # the result so far, kept ones included
+        if save is not None:
+            now = record(*loaded[i], per, time.perf_counter() - t0, False)
+            save(out | {"runs": [*out["runs"], now, *untouched(loaded[i + 1:])], "interrupted": True})
+
+    for i, (run_dir, cfg, policies) in enumerate(loaded):
         t0 = time.perf_counter()
         task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
         n_seeds = jax.tree.leaves(policies)[0].shape[0]
@@ -211,19 +240,15 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
             log(f"  resuming: {n_kept} condition(s) kept from an earlier evaluation")
         try:
             evaluate_policies(task_cfg, policies, episodes=episodes, seed=seed, learned=order, budget=budget,
-                              log=log, out=per)
+                              log=log, out=per, on_condition=functools.partial(snapshot, i, per, t0))
         except KeyboardInterrupt:  # keep the conditions that finished; say so
             out["interrupted"] = True
             log(f"interrupted: {run_dir} keeps {len([k for k in per if ':' not in k])} condition(s)")
-        rank = {n: i for i, n in enumerate([*FIXED, *(n for n, _ in conds)])}  # the table's order, not the run's
-        per = dict(sorted(per.items(), key=lambda kv: (rank.get(kv[0].split(":")[0], len(rank)), kv[0])))
         if per:
-            out["runs"].append({"run_dir": str(run_dir), "method": cfg.method,
-                                "seeds": n_seeds, **summarize(per, learned_main),
-                                "per_adversary": {k: v for k, v in per.items() if k.endswith(":per_adversary")},
-                                "seconds": time.perf_counter() - t0, "complete": not out.get("interrupted"),
-                                "kept_conditions": n_kept})
+            out["runs"].append(record(run_dir, cfg, policies, per, time.perf_counter() - t0,
+                                      not out.get("interrupted")))
         if out.get("interrupted"):
+            out["runs"] += untouched(loaded[i + 1:])
             break
     return out
 
@@ -336,14 +361,14 @@ def main(argv: list[str] | None = None) -> int:
         previous = [read_result(f) for f in args.resume]
         res = evaluate_runs(args.run_dirs, episodes=args.episodes, seed=args.seed, task=args.task,
                             learned=not args.no_learned, literal=not args.no_literal, budget=budget,
-                            previous=previous)
+                            previous=previous, save=(lambda r: write_json(args.json, r)) if args.json else None)
     except (checkpoint.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     table = markdown(res)
     print(table, flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=2))
+        write_json(args.json, res)
     if args.md:
         Path(args.md).write_text(table)
     if args.png:

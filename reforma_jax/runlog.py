@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import platform
 import signal
 import sys
@@ -24,6 +26,15 @@ def versions() -> dict[str, Any]:
     out["backend"] = jax.default_backend()
     out["devices"] = [d.device_kind for d in jax.devices()]
     return out
+
+
+def write_json(path: str | Path, obj: Any, indent: int = 2) -> None:
+    """Write JSON atomically (a temporary file, then a rename): a reader or a killed process never sees half."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=indent))
+    os.replace(tmp, path)
 
 
 class Interrupt:

@@ -105,6 +105,37 @@ def test_resume_keeps_earlier_conditions_and_recomputes_the_rest_identically(sui
         evaluate.evaluate_runs([root / "c"], episodes=4, budget=TINY_BUDGET, log=lambda *_: None, previous=[earlier])
 
 
+def test_saved_result_keeps_every_finished_condition_through_a_kill(suite):
+    """evaluate_runs(save=…), with which paper_tables.py rewrites its part after every condition: at any moment the
+    saved result holds every finished condition, also those an earlier result kept for a run not reached yet, so a
+    process killed while the GPU computes (no handler runs) loses only the condition it was on; resuming from the
+    last saved result gives the uninterrupted numbers."""
+    root, res = suite
+    c = json.loads(json.dumps(res["runs"][2]))  # run "c", partly evaluated earlier
+    for name in ("randomZ", "learned@0.015"):
+        del c["conditions"][name]
+    del c["per_adversary"]["learned@0.015:per_adversary"]
+    earlier = {**res, "runs": [c], "interrupted": True}
+    saved = []
+
+    def killed(msg):  # run "a" dies right after its first learned condition was saved
+        if "learned1x (" in msg:
+            raise KeyboardInterrupt
+
+    evaluate.evaluate_runs([root / "a", root / "c"], episodes=8, budget=TINY_BUDGET, log=killed,
+                           previous=[earlier], save=lambda r: saved.append(json.loads(json.dumps(r))))
+    last = saved[-1]
+    assert last["interrupted"] and [Path(r["run_dir"]).name for r in last["runs"]] == ["a", "c"]
+    assert set(last["runs"][0]["conditions"]) == {*evaluate.FIXED, "learned1x"}
+    assert last["runs"][1]["conditions"] == c["conditions"]
+    again = evaluate.evaluate_runs([root / "a", root / "c"], episodes=8, budget=TINY_BUDGET, log=lambda *_: None,
+                                   previous=[last])
+    for got, want in zip(again["runs"], (res["runs"][0], res["runs"][2]), strict=True):
+        assert got["complete"] and list(got["conditions"]) == list(want["conditions"])
+        for name, v in want["conditions"].items():
+            assert got["conditions"][name]["per_seed"] == v["per_seed"], name
+
+
 def test_condition_cache_keeps_finished_conditions_through_an_interrupt(suite, tmp_path, monkeypatch):
     """experiments/common.condition_cache (what fig3_alpha_sweep.py and table4_herd.py resume from): an evaluation
     stopped after its first learned condition keeps what finished on disk; the resumed one evaluates only the rest
@@ -118,17 +149,20 @@ def test_condition_cache_keeps_finished_conditions_through_an_interrupt(suite, t
     kw = dict(episodes=8, budget=TINY_BUDGET, fixed=("none",), learned=[("learned1x", 0.4), ("learned0.5x", 0.2)])
     path, key = tmp_path / "cache.json", {"run": "c", "episodes": 8}
 
-    def stop(*_):
+    on_disk = []
+
+    def stop(*_):  # after the first learned condition: what a SIGKILL (no handler runs) would leave on disk
+        on_disk.append(set(json.loads(path.read_text())["conditions"]))
         raise KeyboardInterrupt
 
-    with pytest.raises(KeyboardInterrupt), common.condition_cache(path, key) as per:
-        evaluate.evaluate_policies(cfg.task_config(), pol, log=stop, out=per, **kw)
+    with pytest.raises(KeyboardInterrupt), common.condition_cache(path, key) as (per, save):
+        evaluate.evaluate_policies(cfg.task_config(), pol, log=stop, out=per, on_condition=save, **kw)
     kept = json.loads(path.read_text())
-    assert set(kept["conditions"]) == {"none", "learned1x", "learned1x:per_adversary"}
+    assert set(kept["conditions"]) == on_disk[0] == {"none", "learned1x", "learned1x:per_adversary"}
     kept["conditions"]["none"] = [0.5, 0.5]
     path.write_text(json.dumps(kept))
-    with common.condition_cache(path, key) as per:
-        evaluate.evaluate_policies(cfg.task_config(), pol, log=lambda *_: None, out=per, **kw)
+    with common.condition_cache(path, key) as (per, save):
+        evaluate.evaluate_policies(cfg.task_config(), pol, log=lambda *_: None, out=per, on_condition=save, **kw)
     full = evaluate.evaluate_policies(cfg.task_config(), pol, log=lambda *_: None, **kw)
     done = json.loads(path.read_text())
     assert done["conditions"]["none"] == [0.5, 0.5]

@@ -156,7 +156,10 @@ def significance(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 continue
             x, y = np.asarray(by[a][src][cat]["per_seed"]), np.asarray(by[b][src][cat]["per_seed"])
             t = stats.ttest_ind(x, y, equal_var=False)
-            u = stats.mannwhitneyu(x, y, alternative="two-sided")
+            # exact without ties (scipy's default switches to the normal approximation above 8 seeds, whose
+            # smallest p at 10 × 10 is 1.8e-4 instead of the exact 1.1e-5)
+            exact = len(np.unique(np.concatenate([x, y]))) == len(x) + len(y)
+            u = stats.mannwhitneyu(x, y, alternative="two-sided", method="exact" if exact else "asymptotic")
             out.append({"a": a, "b": b, "category": cat, "mean_a": float(x.mean()), "mean_b": float(y.mean()),
                         "diff": float(x.mean() - y.mean()), "welch_p": float(t.pvalue),
                         "mannwhitney_p": float(u.pvalue), "seeds": [len(x), len(y)]})

@@ -172,3 +172,20 @@ def test_condition_cache_keeps_finished_conditions_through_an_interrupt(suite, t
     assert common.cache_devices([path]) == [d.device_kind for d in jax.devices()]
     with pytest.raises(SystemExit, match="other settings"), common.condition_cache(path, {**key, "episodes": 4}):
         pass
+
+
+def test_significance_is_exact_without_ties(monkeypatch):
+    """paper_tables.significance: with 10 seeds per method and no ties the Mann–Whitney p is exact (complete
+    separation gives 2 / C(20, 10) = 1.1e-5, not the normal approximation's 1.8e-4); with ties it falls back to
+    the approximation instead of failing."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
+    import paper_tables
+
+    def run(method, values):
+        return {"method": method, "conditions": {"none": {"per_seed": list(values)}}, "categories": {}}
+
+    (row,) = paper_tables.significance([run("ppo", np.arange(10) + 10.0), run("rarl", np.arange(10.0))])
+    assert (row["a"], row["b"], row["category"], row["seeds"]) == ("ppo", "rarl", "none", [10, 10])
+    assert row["mannwhitney_p"] == pytest.approx(2 / 184756) and row["diff"] == pytest.approx(10.0)
+    (tied,) = paper_tables.significance([run("ppo", [1.0] * 5 + [2.0] * 5), run("rarl", [1.0] * 5 + [1.5] * 5)])
+    assert 0.0 < tied["mannwhitney_p"] < 1.0

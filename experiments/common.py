@@ -135,11 +135,11 @@ def condition_cache(path: Path | None, key: dict[str, Any]) -> Iterator[tuple[di
     stamp = {"conditions": [], "devices": v["devices"], "jax": v.get("jax"),
              "command": command(None, Path(sys.argv[0]).name)}
 
-    def save() -> None:
+    def save() -> None:  # this process's one `computed_on` entry grows with every condition it adds
         if set(conds) != before:
-            stamp["conditions"] = sorted(set(conds) - before)
-            if stamp not in doc["computed_on"]:
+            if not stamp["conditions"]:
                 doc["computed_on"].append(stamp)
+            stamp["conditions"] = sorted(set(conds) - before)
             write_json(path, doc, indent=1)
 
     try:

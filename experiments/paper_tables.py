@@ -131,13 +131,15 @@ def evaluate_methods(args, runs: Path, part: Path | None = None) -> dict[str, An
 
     name = table_name(args.task, args.controller)
     dirs = [runs / f"{name}_{m}" for m in _methods(args.methods)]
-    previous = []
+    files: list[Path] = []
     if args.previous:  # a part file or a directory of parts: keep what they hold for these runs
         src = Path(args.previous)
         files = sorted(src.glob("*.json")) if src.is_dir() else [src]
+    try:
         previous = [p for p in map(evaluate.read_result, files)
                     if p.get("task") == args.task and p.get("controller") == args.controller]
-    try:
+        if part is not None and part.is_file() and part.resolve() not in {f.resolve() for f in files}:
+            previous.append(evaluate.read_result(part))  # rewritten from the first condition on: keep what it holds
         res = evaluate.evaluate_runs(dirs, episodes=args.episodes, budget=_budget(args), previous=previous,
                                      save=(lambda r: write_json(part, stamped(r))) if part else None)
     except ValueError as e:
@@ -232,7 +234,7 @@ def header(name: str, res: dict[str, Any]) -> str:
     stopped = any(e["interrupted"] for e in res["evaluation"])
     few = sorted({t["config"]["seeds"] for t in res["training"].values() if t["config"]["seeds"] < 10})
     if missing or stopped or few:
-        why = ([f"no {', '.join(missing)} runs"] if missing else []) + (
+        why = ([f"no evaluated {', '.join(missing)} runs"] if missing else []) + (
             ["evaluations stopped at their time limit (missing conditions show –)"] if stopped else []) + (
             [f"{'/'.join(map(str, few))} seeds per method"] if few else [])
         lines += [f"**Partial:** {'; '.join(why)}. The protocol is 10 seeds of all five methods.", ""]

@@ -184,8 +184,9 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
 
     `previous`: earlier results of this function (e.g. an interrupted evaluation) made with the same episodes,
     seed, α_train and budget; the conditions they hold for a run (matched by the run directory's name) are kept
-    and only the others are evaluated. `save(result so far)` is called after every condition (marked
-    interrupted until the end), so a caller can keep it on disk; it is a valid `previous`."""
+    and only the others are evaluated. `save(result so far)` is called after every condition, so a caller can keep
+    it on disk: it is marked interrupted, holds every condition finished or kept so far, and is a valid
+    `previous`. The final result is returned, not saved."""
     loaded = [(Path(d), *load_run(d)) for d in run_dirs]
     task_names = {task or c.task for _, c, _ in loaded}
     controllers = {c.controller for _, c, _ in loaded}
@@ -199,6 +200,10 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
                            "attack_budget": budget.as_dict(),
                            "runs": []}
     kept = previous_conditions(previous, out)
+    for d, _, p in loaded:  # before anything is saved: a kept entry of another seed count must not be written
+        n = jax.tree.leaves(p)[0].shape[0]
+        if any(len(v) != n for v in kept.get(d.name, {}).values()):
+            raise ValueError(f"the earlier evaluation of {d.name} has another seed count than its {n}")
     names = {Path(d).name for d, _, _ in loaded}
     # where the kept conditions came from (an earlier part may itself have been resumed)
     out["resumed_from"] = [rec for e in previous if any(Path(r["run_dir"]).name in names for r in e["runs"])
@@ -210,7 +215,7 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
     order = [conds[i] for i in (1, 0, 2) if i < len(conds)] + conds[3:]
     rank = {n: i for i, n in enumerate([*FIXED, *(n for n, _ in conds)])}  # the table's order, not the run's
 
-    def record(run_dir: Path, cfg: TrainConfig, policies: Policy, per: dict[str, list[float]], seconds: float,
+    def record(run_dir: Path, cfg: TrainConfig, policies: Policy, per: dict[str, list[Any]], seconds: float,
                complete: bool) -> dict[str, Any]:
         ordered = dict(sorted(per.items(), key=lambda kv: (rank.get(kv[0].split(":")[0], len(rank)), kv[0])))
         return {"run_dir": str(run_dir), "method": cfg.method, "seeds": jax.tree.leaves(policies)[0].shape[0],
@@ -219,10 +224,12 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
                 "seconds": seconds, "complete": complete,
                 "kept_conditions": len([k for k in kept.get(run_dir.name, {}) if ":" not in k])}
 
-    def untouched(rest: list) -> list[dict[str, Any]]:  # runs not evaluated (yet): what earlier results hold
-        return [record(d, c, p, dict(kept[d.name]), 0.0, False) for d, c, p in rest if kept.get(d.name)]
+    def untouched(rest: list[tuple[Path, TrainConfig, Policy]]) -> list[dict[str, Any]]:
+        """Runs not evaluated (yet): what earlier results hold for them (complete if that is every condition)."""
+        return [record(d, c, p, dict(kept[d.name]), 0.0, set(rank) <= set(kept[d.name]))
+                for d, c, p in rest if kept.get(d.name)]
 
-    def snapshot(i: int, per: dict[str, list[float]], t0: float) -> None:  # the result so far, kept ones included
+    def snapshot(i: int, per: dict[str, list[Any]], t0: float) -> None:  # the result so far, kept ones included
         if save is not None:
             now = record(*loaded[i], per, time.perf_counter() - t0, False)
             save(out | {"runs": [*out["runs"], now, *untouched(loaded[i + 1:])], "interrupted": True})
@@ -232,9 +239,7 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
         task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
         n_seeds = jax.tree.leaves(policies)[0].shape[0]
         log(f"{run_dir}: {cfg.method}, {n_seeds} seed(s)")
-        per: dict[str, list[float]] = dict(kept.get(run_dir.name, {}))
-        if any(len(v) != n_seeds for v in per.values()):
-            raise ValueError(f"the earlier evaluation of {run_dir.name} has another seed count than its {n_seeds}")
+        per: dict[str, list[Any]] = dict(kept.get(run_dir.name, {}))
         n_kept = len([k for k in per if ":" not in k])
         if n_kept:
             log(f"  resuming: {n_kept} condition(s) kept from an earlier evaluation")

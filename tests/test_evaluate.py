@@ -122,10 +122,12 @@ def test_saved_result_keeps_every_finished_condition_through_a_kill(suite):
         if "learned1x (" in msg:
             raise KeyboardInterrupt
 
-    evaluate.evaluate_runs([root / "a", root / "c"], episodes=8, budget=TINY_BUDGET, log=killed,
-                           previous=[earlier], save=lambda r: saved.append(json.loads(json.dumps(r))))
+    stopped = evaluate.evaluate_runs([root / "a", root / "c"], episodes=8, budget=TINY_BUDGET, log=killed,
+                                     previous=[earlier], save=lambda r: saved.append(json.loads(json.dumps(r))))
     last = saved[-1]
     assert last["interrupted"] and [Path(r["run_dir"]).name for r in last["runs"]] == ["a", "c"]
+    assert [r["conditions"] for r in stopped["runs"]] == [r["conditions"] for r in last["runs"]]  # = what it returns
+    assert not last["runs"][1]["complete"]  # "c" lacks two conditions
     assert set(last["runs"][0]["conditions"]) == {*evaluate.FIXED, "learned1x"}
     assert last["runs"][1]["conditions"] == c["conditions"]
     again = evaluate.evaluate_runs([root / "a", root / "c"], episodes=8, budget=TINY_BUDGET, log=lambda *_: None,

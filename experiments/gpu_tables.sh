@@ -33,8 +33,8 @@
 # Knobs (environment): TASKS ("hover gate"), METHODS ("ppo rarl rolah reforma reforma-n"), CONTROLLER (parity),
 # SEEDS (10), STEPS (2e7), ADAPT (3e6), ADV_ITERS (40), EXTRA (more paper_tables options, e.g. "--preset tiny"),
 # LIMIT_S (wall limit of the whole script, 580: training gets SIGINT there and checkpoints; evaluation gets SIGTERM,
-# and its part already holds every condition that finished: it is rewritten after each one), BENCH (a command run alone first, e.g. the scaling benchmark), FIG_EXTRA
-# (more fig3/fig4 options, e.g. "--preset tiny").
+# and its part already holds every condition that finished: it is rewritten after each one), BENCH (a command run
+# alone first, e.g. the scaling benchmark), FIG_EXTRA (more fig3/fig4 options, e.g. "--preset tiny").
 set -u
 out=$1
 tasks=${TASKS:-"hover gate"}

@@ -124,10 +124,10 @@ def evaluate_methods(args, runs: Path, part: Path | None = None) -> dict[str, An
     depend on the evaluation seed only). `part`: rewritten (atomically) after every condition, so a call killed
     while the GPU computes loses at most the condition it was on."""
     t0 = time.perf_counter()
+    stamp = {"command": common.command(None, "paper_tables.py"), "versions": versions()}
 
     def stamped(res: dict[str, Any]) -> dict[str, Any]:
-        return res | {"command": common.command(None, "paper_tables.py"), "versions": versions(),
-                      "wall_s": time.perf_counter() - t0}
+        return res | stamp | {"wall_s": time.perf_counter() - t0}
 
     name = table_name(args.task, args.controller)
     dirs = [runs / f"{name}_{m}" for m in _methods(args.methods)]

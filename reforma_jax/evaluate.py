@@ -115,6 +115,11 @@ def _programs(task_cfg: tasks.TaskConfig, history_len: int, episodes: int, seed:
     return clean, strongest
 
 
+def seed_count(policies: Policy) -> int:
+    """How many seeds a stacked `Policy` holds (its leading axis)."""
+    return jax.tree.leaves(policies)[0].shape[0]
+
+
 def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
                       fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
                       budget: AttackBudget = AttackBudget(), log=print,
@@ -131,7 +136,7 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
     resume passes the same list."""
     done = on_condition or (lambda: None)
     clean, strongest = _programs(task_cfg, policies.history_len, episodes, seed, budget)
-    n_seeds = jax.tree.leaves(policies)[0].shape[0]
+    n_seeds = seed_count(policies)
     out = {} if out is None else out
     for name in fixed:
         if name not in out:
@@ -201,7 +206,7 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
                            "runs": []}
     kept = previous_conditions(previous, out)
     for d, _, p in loaded:  # before anything is saved: a kept entry of another seed count must not be written
-        n = jax.tree.leaves(p)[0].shape[0]
+        n = seed_count(p)
         if any(len(v) != n for v in kept.get(d.name, {}).values()):
             raise ValueError(f"the earlier evaluation of {d.name} has another seed count than its {n}")
     names = {Path(d).name for d, _, _ in loaded}
@@ -218,7 +223,7 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
     def record(run_dir: Path, cfg: TrainConfig, policies: Policy, per: dict[str, list[Any]], seconds: float,
                complete: bool) -> dict[str, Any]:
         ordered = dict(sorted(per.items(), key=lambda kv: (rank.get(kv[0].split(":")[0], len(rank)), kv[0])))
-        return {"run_dir": str(run_dir), "method": cfg.method, "seeds": jax.tree.leaves(policies)[0].shape[0],
+        return {"run_dir": str(run_dir), "method": cfg.method, "seeds": seed_count(policies),
                 **summarize(ordered, learned_main),
                 "per_adversary": {k: v for k, v in ordered.items() if k.endswith(":per_adversary")},
                 "seconds": seconds, "complete": complete,
@@ -237,7 +242,7 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
     for i, (run_dir, cfg, policies) in enumerate(loaded):
         t0 = time.perf_counter()
         task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
-        n_seeds = jax.tree.leaves(policies)[0].shape[0]
+        n_seeds = seed_count(policies)
         log(f"{run_dir}: {cfg.method}, {n_seeds} seed(s)")
         per: dict[str, list[Any]] = dict(kept.get(run_dir.name, {}))
         n_kept = len([k for k in per if ":" not in k])

@@ -28,6 +28,7 @@
 # committed ones, or an earlier call's tables.tgz unpacked into the checkout) copied into WORK first, where WORK
 # lacks them: a call that lands on a fresh machine resumes from them. Compiled programs are cached in WORK/jaxcache
 # across processes and calls.
+# Wheels: experiments/device_wheels.sh leaves in .whl/ the five the machine needs (17 of 32 MiB; carry .whl).
 # Keep to 3–4 processes per call where REFORMA trains (10 processes made its compiles take 240 s + 140 s).
 #
 # Knobs (environment): TASKS ("hover gate"), METHODS ("ppo rarl rolah reforma reforma-n"), CONTROLLER (parity),

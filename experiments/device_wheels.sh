@@ -15,13 +15,12 @@
 # Usage, from the repository root: experiments/device_wheels.sh   (then carry .whl, as gpu_tables.sh says)
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
-keep=(mujoco-4 mujoco_core- mujoco_mjx- trimesh- brax-)
-missing=0
-for k in "${keep[@]}"; do compgen -G ".whl/${k}*.whl" > /dev/null || missing=1; done
-if [ "$missing" = 1 ]; then ../shared/tools/device-wheels.sh; fi
+keep=(mujoco mujoco_core mujoco_mjx trimesh brax)  # distribution names as in a wheel's file name (mujoco 3: no core)
+for k in mujoco mujoco_mjx trimesh brax; do
+  compgen -G ".whl/${k}-*.whl" > /dev/null || { ../shared/tools/device-wheels.sh; break; }
+done
 for w in .whl/*.whl; do
-  b=$(basename "$w") ok=0
-  for k in "${keep[@]}"; do [[ $b == "$k"* ]] && ok=1; done
-  [ "$ok" = 1 ] || { echo "dropping $b"; rm -f "$w"; }
+  b=$(basename "$w")
+  [[ " ${keep[*]} " == *" ${b%%-*} "* ]] || { echo "dropping $b"; rm -f "$w"; }
 done
 du -sh .whl

@@ -429,7 +429,10 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
         "wall_s": time.perf_counter() - t_start,
         "compile_s": sum(summary[p]["compile_s"] for p in ("phase1", "phase2") if p in summary),
         "train_s": sum(summary[p]["train_s"] for p in ("phase1", "phase2") if p in summary),
-        "interrupted": interrupted, "resumed_from_iteration": summary.get("phase1", {}).get("resumed_from_iteration"),
+        "interrupted": interrupted,
+        # where this process began: phase 1's iteration, or phase 2's when an earlier process finished phase 1
+        "resumed_in_phase": "phase1" if "phase1" in summary else "phase2",
+        "resumed_from_iteration": summary["phase1" if "phase1" in summary else "phase2"]["resumed_from_iteration"],
     })
     done = sum(summary[p]["env_steps_per_seed"] - summary[p]["resumed_from_iteration"] * cfg.steps_per_iter
                for p in ("phase1", "phase2") if p in summary)

@@ -184,6 +184,7 @@ def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
     assert checkpoint.latest_step(d / "checkpoints_phase2") == 2 * cfg.iters_per_chunk
     s = train.run(cfg, d, progress=False, resume=True)  # continues phase 2 to the end (phase 1 resume: test_train)
     assert not s["interrupted"] and s["deployed"] and "phase1" not in s
+    assert s["resumed_in_phase"] == "phase2" and s["resumed_from_iteration"] == 2 * cfg.iters_per_chunk
     # the summary still counts phase 1's steps (from its checkpoint) and all of phase 2's
     assert s["env_steps_per_seed"] == cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter
     assert s["adapt_env_steps_per_seed"] == cfg.adapt_iters * cfg.steps_per_iter

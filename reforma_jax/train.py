@@ -419,6 +419,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
         for i in range(cfg.seeds):
             pol.export_policy(run_dir / f"policy_seed{i}", index(policies, i), {**meta, "seed_index": i})
     per_seed = np.asarray(final["return_per_seed"])
+    first_phase = "phase1" if "phase1" in summary else "phase2"
     summary.update({
         "normalized_return_mean": float(per_seed.mean()), "normalized_return_std": float(per_seed.std()),
         "normalized_return_per_seed": per_seed.tolist(), "deployed": "phase2" in summary or not cfg.is_reforma,
@@ -431,8 +432,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
         "train_s": sum(summary[p]["train_s"] for p in ("phase1", "phase2") if p in summary),
         "interrupted": interrupted,
         # where this process began: phase 1's iteration, or phase 2's when an earlier process finished phase 1
-        "resumed_in_phase": "phase1" if "phase1" in summary else "phase2",
-        "resumed_from_iteration": summary["phase1" if "phase1" in summary else "phase2"]["resumed_from_iteration"],
+        "resumed_in_phase": first_phase, "resumed_from_iteration": summary[first_phase]["resumed_from_iteration"],
     })
     done = sum(summary[p]["env_steps_per_seed"] - summary[p]["resumed_from_iteration"] * cfg.steps_per_iter
                for p in ("phase1", "phase2") if p in summary)

@@ -9,7 +9,8 @@
 #       --runs X/runs --parts X/parts --out experiments/results
 #
 # JOBS: chains separated by spaces, run side by side; a chain's steps ('+') run one after the other while they
-# succeed. A step is STAGE:TASK:METHODS with STAGE
+# succeed. A step is STAGE:TASK:METHODS[:CONTROLLER] (CONTROLLER, parity or cascade, defaults to $CONTROLLER, so one
+# call can mix e.g. train:gate:reforma-n and train:gate:ppo:cascade chains) with STAGE
 #   train  paper_tables.py train --resume: continues a stopped run from its checkpoint, skips a finished one
 #   eval   paper_tables.py evaluate --previous WORK/parts: keeps the conditions an earlier (stopped) part holds
 #   fig4   fig4_latent.py on the trained REFORMA run (skipped once WORK/figs/fig4_latent_TASK.json exists)
@@ -43,7 +44,7 @@ ctrl=${CONTROLLER:-parity}
 work=${WORK:-/tmp/gpu_tables}
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$work/jaxcache}
-common=(--controller "$ctrl" --seeds "${SEEDS:-10}" --steps "${STEPS:-2e7}" --adapt-steps "${ADAPT:-3e6}"
+common=(--seeds "${SEEDS:-10}" --steps "${STEPS:-2e7}" --adapt-steps "${ADAPT:-3e6}"
         --adv-iters "${ADV_ITERS:-40}" ${EXTRA:-})
 mkdir -p "$out" "$work/logs" "$work/parts" "$work/runs" "$work/figs" "$JAX_COMPILATION_CACHE_DIR"
 [ -n "${SEED_RUNS:-}" ] && cp -rn "$SEED_RUNS"/. "$work/runs/"
@@ -58,16 +59,17 @@ if [ -z "${JOBS:-}" ]; then
   for t in $tasks; do for m in ${METHODS:-ppo rarl rolah reforma reforma-n}; do JOBS+=" train:$t:$m+eval:$t:$m"; done; done
 fi
 
-step() {  # STAGE TASK METHODS
-  local stage=$1 t=$2 m=$3 name
+step() {  # STAGE TASK METHODS CONTROLLER
+  local stage=$1 t=$2 m=$3 ctrl=${4:-$ctrl} name
+  case $ctrl in parity|cascade) ;; *) echo "unknown controller '$ctrl' in step $stage:$t:$m (parity or cascade)"; return 2 ;; esac
   name=$(table "$t")
   [ "$ctrl" = cascade ] && name+=_cascade
-  echo "== $(date +%T) $stage $t $m (left $(left) s)"
+  echo "== $(date +%T) $stage $t $m $ctrl (left $(left) s)"
   case $stage in
     train) timeout -s INT -k 60 "$(left)" python experiments/paper_tables.py train --task "$t" --methods "$m" \
-             "${common[@]}" --resume --work "$work/train" --keep "$work/runs" ;;
+             --controller "$ctrl" "${common[@]}" --resume --work "$work/train" --keep "$work/runs" ;;
     eval) timeout -s TERM -k 30 "$(left)" python experiments/paper_tables.py evaluate --task "$t" --methods "$m" \
-            "${common[@]}" --runs "$work/runs" --previous "$work/parts" --part "$work/parts/${ctrl}_${t}_${m//,/_}.json" ;;
+            --controller "$ctrl" "${common[@]}" --runs "$work/runs" --previous "$work/parts" --part "$work/parts/${ctrl}_${t}_${m//,/_}.json" ;;
     fig4) [ -f "$work/figs/fig4_latent_$t.json" ] && { echo "fig4 $t: done before"; return 0; }
           timeout -s TERM -k 30 "$(left)" python experiments/fig4_latent.py --run "$work/train/${name}_$m" \
             --out "$work/figs" ${FIG_EXTRA:-} ;;
@@ -90,8 +92,8 @@ step() {  # STAGE TASK METHODS
 chain() {  # one job: its steps in order, while they succeed
   local s
   for s in ${1//+/ }; do
-    IFS=: read -r stage t m <<< "$s"
-    step "$stage" "$t" "$m" || return $?
+    IFS=: read -r stage t m c <<< "$s"
+    step "$stage" "$t" "$m" "$c" || return $?
   done
 }
 

@@ -185,6 +185,9 @@ def make_table(args, runs: Path, parts: list[dict[str, Any]], out: Path) -> dict
         d = runs / f"{name}_{r['method']}"
         s = json.loads((d / "summary.json").read_text())
         rec = {k: v for k, v in s.items() if k not in ("phase1", "phase2")}
+        # a resumed run's summary times only its last process (older summaries say so per phase only)
+        rec["resumed"] = bool(any(s.get(p, {}).get("resumed_from_iteration") for p in ("phase1", "phase2"))
+                              or s.get("resumed_from_iteration"))  # 0 / None: this process started the run
         rec["config"] = json.loads((d / "config.json").read_text())
         rec["versions"] = json.loads((d / "versions.json").read_text())
         if (d / "train_command.txt").is_file():
@@ -224,7 +227,9 @@ def header(name: str, res: dict[str, Any]) -> str:
              "0.005 / 0.01 / 0.015 (ours: the α_train multiples; the literal α are the extra `learned@` columns).",
              "", "Commands:", ""]
     lines += [f"- train {m}: `{t.get('command', '?')}` (wall {t['wall_s']:.0f} s, train {t['train_s']:.0f} s, "
-              f"compile {t['compile_s']:.0f} s)" for m, t in res["training"].items()]
+              f"compile {t['compile_s']:.0f} s" + ("; its last process, which resumed a stopped run: the earlier "
+                                                   "processes' times are in their logs" if t.get("resumed") else "")
+              + ")" for m, t in res["training"].items()]
     for e in res["evaluation"]:
         lines.append(f"- evaluate: `{e['command']}` (wall {e['wall_s']:.0f} s)")
         lines += [f"  - resuming the conditions of `{r['command']}` ({r['devices'][0] if r['devices'] else '?'}, "

@@ -35,7 +35,7 @@ from scipy import stats
 
 from reforma_jax import evaluate
 from reforma_jax.latent import latent_diagnostics
-from reforma_jax.runlog import versions, write_json
+from reforma_jax.runlog import check_writable, versions, write_json
 
 import common
 
@@ -136,6 +136,8 @@ def evaluate_methods(args, runs: Path, part: Path | None = None) -> dict[str, An
         src = Path(args.previous)
         files = sorted(src.glob("*.json")) if src.is_dir() else [src]
     try:
+        if part is not None:
+            check_writable(part)
         previous = [p for p in map(evaluate.read_result, files)
                     if p.get("task") == args.task and p.get("controller") == args.controller]
         if part is not None and part.is_file() and part.resolve() not in {f.resolve() for f in files}:

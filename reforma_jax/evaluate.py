@@ -35,7 +35,7 @@ from reforma_jax import checkpoint, tasks
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
 from reforma_jax.policy import Policy, act_fn, load_policy
 from reforma_jax.rl import attack, ppo, rollout
-from reforma_jax.runlog import write_json
+from reforma_jax.runlog import check_writable, write_json
 from reforma_jax.treeutil import stack
 
 FIXED = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ")
@@ -368,6 +368,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     try:
+        for out in (args.json, args.md, args.png):
+            if out:
+                check_writable(out)
         previous = [read_result(f) for f in args.resume]
         res = evaluate_runs(args.run_dirs, episodes=args.episodes, seed=args.seed, task=args.task,
                             learned=not args.no_learned, literal=not args.no_literal, budget=budget,

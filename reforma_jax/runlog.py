@@ -37,6 +37,21 @@ def write_json(path: str | Path, obj: Any, indent: int = 2) -> None:
     os.replace(tmp, path)
 
 
+def check_writable(path: str | Path) -> None:
+    """Raise ValueError naming `path` if it cannot be written: checked before an evaluation starts, so that a bad
+    output path fails in a second rather than after the GPU has computed every condition."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"cannot write {path}: it is a directory")
+    probe = path.with_name(path.name + ".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"cannot write {path}: {e.strerror or e}") from None
+
+
 class Interrupt:
     """First Ctrl-C: finish the running chunk, checkpoint, exit. Second: abort at once."""
 

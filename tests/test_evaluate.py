@@ -2,6 +2,7 @@
 common random numbers across methods, the table/JSON/PNG outputs, and clear errors for bad run dirs."""
 
 import json
+import time
 from pathlib import Path
 
 import jax
@@ -79,6 +80,14 @@ def test_outputs_and_cli_errors(suite, tmp_path, capsys):
     with pytest.raises(SystemExit):
         evaluate.main([str(root / "a"), "--adv-seeds", "0"])
     assert "seeds must be >= 1" in capsys.readouterr().err
+    # an output that cannot be written is named before anything is evaluated (not after every condition)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    t0 = time.perf_counter()
+    assert evaluate.main([str(root / "a"), "--json", str(blocker / "out.json")]) == 2
+    assert f"cannot write {blocker / 'out.json'}" in capsys.readouterr().err and time.perf_counter() - t0 < 5
+    assert evaluate.main([str(root / "a"), "--md", str(tmp_path)]) == 2
+    assert "it is a directory" in capsys.readouterr().err
 
 
 def test_resume_keeps_earlier_conditions_and_recomputes_the_rest_identically(suite):

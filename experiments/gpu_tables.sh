@@ -24,7 +24,8 @@
 # Default JOBS: for each of TASKS one chain per method of METHODS: train+eval.
 #
 # Everything is written under WORK (default /tmp/gpu_tables, kept while the machine stays warm) and packed, without
-# checkpoints, into the one file OUT/tables.tgz at the end: the device tool returns only a limited number of files.
+# checkpoints, into the one file OUT/tables.tgz (the device tool returns only a limited number of files): every
+# PACK_EVERY_S (30) while the chains run, and at the end.
 # SEED_RUNS / SEED_PARTS / SEED_FIGS / SEED_TABLE4: directories of kept runs / parts / figs / Table IV runs (e.g.
 # committed ones, or an earlier call's tables.tgz unpacked into the checkout) copied into WORK first, where WORK
 # lacks them: a call that lands on a fresh machine resumes from them. Compiled programs are cached in WORK/jaxcache
@@ -98,6 +99,15 @@ chain() {  # one job: its steps in order, while they succeed
 }
 
 if [ -n "${BENCH:-}" ]; then echo "== bench: $BENCH"; bash -c "$BENCH" > "$work/logs/bench.log" 2>&1; tail -n 15 "$work/logs/bench.log"; fi
+pack() {  # everything but checkpoints into OUT/tables.tgz, atomically (tar's 1: a file changed while read)
+  mkdir -p "$work/table4"
+  tar czf "$out/tables.tgz.tmp" --exclude='checkpoints*' -C "$work" logs parts runs figs table4 2>/dev/null
+  [ $? -le 1 ] && mv "$out/tables.tgz.tmp" "$out/tables.tgz"
+}
+# Pack every PACK_EVERY_S while the chains run: a call that the device's own limit kills (rc 124/137) still brings
+# back, in OUT, the runs kept and the evaluation conditions finished by the last pack.
+( trap 'kill "$s" 2>/dev/null; exit 0' TERM; while :; do sleep "${PACK_EVERY_S:-30}" & s=$!; wait "$s"; pack; done ) &
+packer=$!
 pids=()
 for j in $JOBS; do
   chain "$j" >> "$work/logs/${j//[:+,]/_}.log" 2>&1 &
@@ -107,6 +117,7 @@ rc=0
 for p in "${pids[@]}"; do wait "$p" || rc=$?; done
 nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv 2>/dev/null
 for f in "$work"/logs/*.log; do echo "--- $f"; grep -v "import warp\|mujoco_warp" "$f" | tail -n 6; done
-mkdir -p "$work/table4"
-tar czf "$out/tables.tgz" --exclude='checkpoints*' -C "$work" logs parts runs figs table4
+kill "$packer" 2>/dev/null; wait "$packer" 2>/dev/null
+pack || { echo "packing $out/tables.tgz failed"; rc=1; }
+rm -f "$out/tables.tgz.tmp"
 exit $rc

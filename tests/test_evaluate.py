@@ -2,7 +2,6 @@
 common random numbers across methods, the table/JSON/PNG outputs, and clear errors for bad run dirs."""
 
 import json
-import time
 from pathlib import Path
 
 import jax
@@ -64,7 +63,7 @@ def test_common_random_numbers_across_methods(suite):
     assert a["conditions"]["randomZ"]["per_seed"] != a["conditions"]["none"]["per_seed"]
 
 
-def test_outputs_and_cli_errors(suite, tmp_path, capsys):
+def test_outputs_and_cli_errors(suite, tmp_path, capsys, monkeypatch):
     root, res = suite
     md = evaluate.markdown(res)
     assert md.count("\n") == 2 + 3 and "learned1x (α=0.4)" in md and "± " in md
@@ -83,9 +82,9 @@ def test_outputs_and_cli_errors(suite, tmp_path, capsys):
     # an output that cannot be written is named before anything is evaluated (not after every condition)
     blocker = tmp_path / "file"
     blocker.write_text("")
-    t0 = time.perf_counter()
+    monkeypatch.setattr(evaluate, "evaluate_runs", lambda *a, **k: pytest.fail("evaluated before checking outputs"))
     assert evaluate.main([str(root / "a"), "--json", str(blocker / "out.json")]) == 2
-    assert f"cannot write {blocker / 'out.json'}" in capsys.readouterr().err and time.perf_counter() - t0 < 5
+    assert f"cannot write {blocker / 'out.json'}" in capsys.readouterr().err
     assert evaluate.main([str(root / "a"), "--md", str(tmp_path)]) == 2
     assert "it is a directory" in capsys.readouterr().err
 

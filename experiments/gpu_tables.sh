@@ -7,6 +7,8 @@
 #     experiments/gpu_tables.sh OUT
 #   then, on any machine: tar xzf OUT/tables.tgz -C X && python experiments/paper_tables.py table --task hover \
 #       --runs X/runs --parts X/parts --out experiments/results
+#   (with SEED_RUNS, X/runs holds only the runs that changed on the machine: copy them into SEED_RUNS first and build
+#   the table from there; a pack over 15 MiB comes as OUT/tables.tgz.part00, part01, …: cat them | tar xz -C X)
 #
 # JOBS: chains separated by spaces, run side by side; a chain's steps ('+') run one after the other while they
 # succeed. A step is STAGE:TASK:METHODS[:CONTROLLER] (CONTROLLER, parity or cascade, defaults to $CONTROLLER, so one
@@ -25,7 +27,9 @@
 #
 # Everything is written under WORK (default /tmp/gpu_tables, kept while the machine stays warm) and packed, without
 # checkpoints, into the one file OUT/tables.tgz (the device tool returns only a limited number of files): every
-# PACK_EVERY_S (30) while the chains run, and at the end.
+# PACK_EVERY_S (30) while the chains run, and at the end. Of the runs, only those with a file newer than the seeding
+# are packed (the seeded ones come back only if they changed), and a pack over 15 MiB is split into parts: the device
+# returns no file over 16 MiB (in session 35 a pack of all 20 ten-seed runs was 16.3 MB and did not come back).
 # SEED_RUNS / SEED_PARTS / SEED_FIGS / SEED_TABLE4: directories of kept runs / parts / figs / Table IV runs (e.g.
 # committed ones, or an earlier call's tables.tgz unpacked into the checkout) copied into WORK first, where WORK
 # lacks them: a call that lands on a fresh machine resumes from them. Compiled programs are cached in WORK/jaxcache
@@ -52,6 +56,8 @@ mkdir -p "$out" "$work/logs" "$work/parts" "$work/runs" "$work/figs" "$JAX_COMPI
 [ -n "${SEED_PARTS:-}" ] && cp -n "$SEED_PARTS"/*.json "$work/parts/" 2>/dev/null
 [ -n "${SEED_FIGS:-}" ] && cp -rn "$SEED_FIGS"/. "$work/figs/"
 [ -n "${SEED_TABLE4:-}" ] && mkdir -p "$work/table4" && cp -rn "$SEED_TABLE4"/. "$work/table4/"
+mark=$work/.seeded  # set once, after the first call's seeding: a run with a newer file was trained (or changed) here
+[ -f "$mark" ] || touch "$mark"
 end=$(( $(date +%s) + ${LIMIT_S:-580} ))
 left() { echo $(( end - $(date +%s) )); }
 table() { [ "$1" = hover ] && echo table2_hover || echo table3_gate; }
@@ -99,10 +105,20 @@ chain() {  # one job: its steps in order, while they succeed
 }
 
 if [ -n "${BENCH:-}" ]; then echo "== bench: $BENCH"; bash -c "$BENCH" > "$work/logs/bench.log" 2>&1; tail -n 15 "$work/logs/bench.log"; fi
-pack() {  # everything but checkpoints into OUT/tables.tgz, atomically (tar's 1: a file changed while read)
+pack() {  # all but checkpoints and unchanged seeded runs into OUT/tables.tgz, atomically (tar's 1: a file changed)
+  local runs=() d
   mkdir -p "$work/table4"
-  tar czf "$out/tables.tgz.tmp" --exclude='checkpoints*' -C "$work" logs parts runs figs table4 2>/dev/null
-  [ $? -le 1 ] && mv "$out/tables.tgz.tmp" "$out/tables.tgz"
+  for d in "$work"/runs/*/; do
+    [ -d "$d" ] && [ -n "$(find "$d" -newer "$mark" -print -quit)" ] && runs+=("runs/$(basename "$d")")
+  done
+  tar czf "$out/tables.tgz.tmp" --exclude='checkpoints*' -C "$work" logs parts figs table4 "${runs[@]}" 2>/dev/null
+  [ $? -le 1 ] || return 1
+  rm -f "$out"/tables.tgz.part*
+  if [ "$(stat -c %s "$out/tables.tgz.tmp")" -gt $(( 15 * 1024 * 1024 )) ]; then
+    split -b 15M -d "$out/tables.tgz.tmp" "$out/tables.tgz.part" && rm -f "$out/tables.tgz" "$out/tables.tgz.tmp"
+  else
+    mv "$out/tables.tgz.tmp" "$out/tables.tgz"
+  fi
 }
 # Pack every PACK_EVERY_S while the chains run: a call that the device's own limit kills (rc 124/137) still brings
 # back, in OUT, the runs kept and the evaluation conditions finished by the last pack.
@@ -119,5 +135,6 @@ nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv 2>/dev/null
 for f in "$work"/logs/*.log; do echo "--- $f"; grep -v "import warp\|mujoco_warp" "$f" | tail -n 6; done
 kill "$packer" 2>/dev/null; wait "$packer" 2>/dev/null
 pack || { echo "packing $out/tables.tgz failed"; rc=1; }
+ls "$out"/tables.tgz.part* >/dev/null 2>&1 && echo "the pack is over 15 MiB: $(cd "$out" && echo tables.tgz.part*)"
 rm -f "$out/tables.tgz.tmp"
 exit $rc

@@ -193,6 +193,10 @@ def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
     mse = [r["mse"] for r in rows]
     print(f"\nphase-2 MSE per iteration: {np.round(mse, 4).tolist()}")
     assert np.mean(mse[-2:]) < np.mean(mse[:2])
+    # a phase-2 resume continues the same run: bit for bit what one uninterrupted process gives
+    full = train.run(cfg, tmp_path / "full", progress=False)
+    assert full["normalized_return_per_seed"] == s["normalized_return_per_seed"]
+    assert [json.loads(r)["mse"] for r in (tmp_path / "full" / "metrics_phase2.jsonl").read_text().splitlines()] == mse
     policy, meta = load_policy(d / "policy_seed0")
     assert meta["variant"] == "reforma" and policy.history_len == 40 and policy.rho is not None
     # the export reproduces the run's final (deployed) evaluation

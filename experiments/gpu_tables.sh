@@ -29,7 +29,8 @@
 # checkpoints, into the one file OUT/tables.tgz (the device tool returns only a limited number of files): every
 # PACK_EVERY_S (30) while the chains run, and at the end. Of the runs, only those with a file newer than the seeding
 # are packed (the seeded ones come back only if they changed), and a pack over 15 MiB is split into parts: the device
-# returns no file over 16 MiB (in session 35 a pack of all 20 ten-seed runs was 16.3 MB and did not come back).
+# returns no file over 16 MiB (in session 35 a pack of 18 ten-seed runs came back at 16.3 MB, one of 20 did not).
+# A split pack is complete once the call ends; a single tables.tgz is replaced atomically at every pack.
 # SEED_RUNS / SEED_PARTS / SEED_FIGS / SEED_TABLE4: directories of kept runs / parts / figs / Table IV runs (e.g.
 # committed ones, or an earlier call's tables.tgz unpacked into the checkout) copied into WORK first, where WORK
 # lacks them: a call that lands on a fresh machine resumes from them. Compiled programs are cached in WORK/jaxcache
@@ -105,7 +106,7 @@ chain() {  # one job: its steps in order, while they succeed
 }
 
 if [ -n "${BENCH:-}" ]; then echo "== bench: $BENCH"; bash -c "$BENCH" > "$work/logs/bench.log" 2>&1; tail -n 15 "$work/logs/bench.log"; fi
-pack() {  # all but checkpoints and unchanged seeded runs into OUT/tables.tgz, atomically (tar's 1: a file changed)
+pack() {  # all but checkpoints and unchanged seeded runs into OUT/tables.tgz (tar's 1: a file changed while read)
   local runs=() d
   mkdir -p "$work/table4"
   for d in "$work"/runs/*/; do

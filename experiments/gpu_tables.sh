@@ -106,6 +106,7 @@ chain() {  # one job: its steps in order, while they succeed
 }
 
 if [ -n "${BENCH:-}" ]; then echo "== bench: $BENCH"; bash -c "$BENCH" > "$work/logs/bench.log" 2>&1; tail -n 15 "$work/logs/bench.log"; fi
+pack_mib=15  # a returned file may have 16 MiB: a bigger pack is split into parts of this size
 pack() {  # all but checkpoints and unchanged seeded runs into OUT/tables.tgz (tar's 1: a file changed while read)
   local runs=() d
   mkdir -p "$work/table4"
@@ -115,8 +116,8 @@ pack() {  # all but checkpoints and unchanged seeded runs into OUT/tables.tgz (t
   tar czf "$out/tables.tgz.tmp" --exclude='checkpoints*' -C "$work" logs parts figs table4 "${runs[@]}" 2>/dev/null
   [ $? -le 1 ] || return 1
   rm -f "$out"/tables.tgz.part*
-  if [ "$(stat -c %s "$out/tables.tgz.tmp")" -gt $(( 15 * 1024 * 1024 )) ]; then
-    split -b 15M -d "$out/tables.tgz.tmp" "$out/tables.tgz.part" && rm -f "$out/tables.tgz" "$out/tables.tgz.tmp"
+  if [ "$(stat -c %s "$out/tables.tgz.tmp")" -gt $(( pack_mib * 1024 * 1024 )) ]; then
+    split -b "${pack_mib}M" -d "$out/tables.tgz.tmp" "$out/tables.tgz.part" && rm -f "$out/tables.tgz" "$out/tables.tgz.tmp"
   else
     mv "$out/tables.tgz.tmp" "$out/tables.tgz"
   fi
@@ -136,6 +137,6 @@ nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv 2>/dev/null
 for f in "$work"/logs/*.log; do echo "--- $f"; grep -v "import warp\|mujoco_warp" "$f" | tail -n 6; done
 kill "$packer" 2>/dev/null; wait "$packer" 2>/dev/null
 pack || { echo "packing $out/tables.tgz failed"; rc=1; }
-ls "$out"/tables.tgz.part* >/dev/null 2>&1 && echo "the pack is over 15 MiB: $(cd "$out" && echo tables.tgz.part*)"
+ls "$out"/tables.tgz.part* >/dev/null 2>&1 && echo "the pack is over $pack_mib MiB: $(cd "$out" && echo tables.tgz.part*)"
 rm -f "$out/tables.tgz.tmp"
 exit $rc

@@ -1,10 +1,12 @@
 """experiments/gpu_tables.sh's pack: what a device call brings back (no GPU needed: the chains are a no-op step)."""
 import os
+import re
 import subprocess
 import tarfile
 from pathlib import Path
 
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "gpu_tables.sh"
+PACK_MIB = int(re.search(r"^pack_mib=(\d+)", SCRIPT.read_text(), re.M).group(1))  # the split size the script uses
 
 
 def _call(tmp: Path, seed: Path, out: Path) -> subprocess.CompletedProcess:
@@ -26,14 +28,14 @@ def test_pack_holds_only_changed_runs_and_splits_a_large_one(tmp_path):
     r = _call(tmp_path, seed, out)
     assert "unknown stage noop" in (tmp_path / "work" / "logs" / "noop_hover_ppo.log").read_text(), r.stdout
     assert (out / "tables.tgz").is_file() and _runs(out / "tables.tgz") == set()  # the seeded run stays behind
-    # a run written on the machine after the seeding comes back; over 15 MiB the pack comes in parts
+    # a run written on the machine after the seeding comes back; over PACK_MIB the pack comes in parts
     new = tmp_path / "work" / "runs" / "new"
     new.mkdir()
-    (new / "big.bin").write_bytes(os.urandom(17 * 1024 * 1024))
+    (new / "big.bin").write_bytes(os.urandom((PACK_MIB + 2) * 1024 * 1024))
     r = _call(tmp_path, seed, out)
     parts = sorted(out.glob("tables.tgz.part*"))
     assert len(parts) == 2 and not (out / "tables.tgz").exists(), r.stdout
-    assert all(p.stat().st_size <= 15 * 1024 * 1024 for p in parts) and "over 15 MiB" in r.stdout
+    assert all(p.stat().st_size <= PACK_MIB * 1024 * 1024 for p in parts) and f"over {PACK_MIB} MiB" in r.stdout
     joined = tmp_path / "joined.tgz"
     joined.write_bytes(b"".join(p.read_bytes() for p in parts))
     assert _runs(joined) == {"new"}

@@ -37,6 +37,12 @@ def write_json(path: str | Path, obj: Any, indent: int = 2) -> None:
     os.replace(tmp, path)
 
 
+def read_jsonl(path: str | Path) -> list[dict]:
+    """The rows of a JSON-lines log (metrics.jsonl, metrics_phase2.jsonl), one dict per line; [] if it is absent."""
+    path = Path(path)
+    return [json.loads(r) for r in path.read_text().splitlines()] if path.exists() else []
+
+
 def check_writable(path: str | Path) -> None:
     """Raise ValueError naming `path` if it cannot be written: checked before an evaluation starts, so that a bad
     output path fails in a second rather than after the GPU has computed every condition."""

@@ -283,7 +283,7 @@ def _drive(cfg: TrainConfig, ph: _Phase, carry: Any, run_dir: Path, *, progress_
     compiled, eval_all, compile_s = _compiled(ph.program, carry)
     done_iters = int(np.asarray(carry.iteration)[0])
     start_chunk = done_iters // cfg.iters_per_chunk
-    rows = [json.loads(r) for r in ph.metrics_path.read_text().splitlines()] if ph.metrics_path.exists() else []
+    rows = runlog.read_jsonl(ph.metrics_path)
     rows = [r for r in rows if r.get("iteration", 0) <= done_iters]  # drop rows past the checkpoint
     ph.metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     evals = json.loads(ph.evals_path.read_text()) if ph.evals_path.exists() else []

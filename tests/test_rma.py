@@ -2,14 +2,13 @@
 blindness to ā, the deployment policy's inputs, and a tiny two-phase run with resume from either phase."""
 
 import inspect
-import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reforma_jax import checkpoint, latent, tasks, train
+from reforma_jax import checkpoint, latent, runlog, tasks, train
 from reforma_jax.config import build_config
 from reforma_jax.policy import Policy, act, act_fn, load_policy
 from reforma_jax.rl import networks, ppo, rma, rollout
@@ -173,11 +172,6 @@ def _rf(**over):
                                  "task.episode_s": 1.0, **over})
 
 
-def _phase2_rows(run_dir):
-    """The adaptation phase's per-iteration metrics, one dict per line of metrics_phase2.jsonl."""
-    return [json.loads(r) for r in (run_dir / "metrics_phase2.jsonl").read_text().splitlines()]
-
-
 def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
     cfg = _rf()
     d = tmp_path / "rf"
@@ -193,7 +187,7 @@ def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
     # the summary still counts phase 1's steps (from its checkpoint) and all of phase 2's
     assert s["env_steps_per_seed"] == cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter
     assert s["adapt_env_steps_per_seed"] == cfg.adapt_iters * cfg.steps_per_iter
-    rows = _phase2_rows(d)
+    rows = runlog.read_jsonl(d / "metrics_phase2.jsonl")
     assert [r["iteration"] for r in rows] == list(range(1, cfg.adapt_iters + 1))
     mse = [r["mse"] for r in rows]
     print(f"\nphase-2 MSE per iteration: {np.round(mse, 4).tolist()}")
@@ -201,7 +195,7 @@ def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
     # a phase-2 resume continues the same run: bit for bit what one uninterrupted process gives
     full = train.run(cfg, tmp_path / "full", progress=False)
     assert full["normalized_return_per_seed"] == s["normalized_return_per_seed"]
-    assert [r["mse"] for r in _phase2_rows(tmp_path / "full")] == mse
+    assert [r["mse"] for r in runlog.read_jsonl(tmp_path / "full" / "metrics_phase2.jsonl")] == mse
     policy, meta = load_policy(d / "policy_seed0")
     assert meta["variant"] == "reforma" and policy.history_len == 40 and policy.rho is not None
     # the export reproduces the run's final (deployed) evaluation

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reforma_jax import checkpoint, train
+from reforma_jax import checkpoint, runlog, train
 from reforma_jax.config import build_config, parse_value
 from reforma_jax.policy import act_fn, load_policy
 from reforma_jax.rl import rollout
@@ -92,7 +92,7 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(tmp_path):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert full["normalized_return_per_seed"] == resumed["normalized_return_per_seed"]
-    rows = [json.loads(r) for r in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+    rows = runlog.read_jsonl(tmp_path / "part" / "metrics.jsonl")
     assert [r["iteration"] for r in rows] == list(range(1, cfg.num_chunks * cfg.iters_per_chunk + 1))
     for f in ("config.json", "versions.json", "learning_curve.png", "summary.json", "evals.json"):
         assert (tmp_path / "full" / f).is_file(), f

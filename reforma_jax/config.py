@@ -9,6 +9,7 @@ from typing import Any
 import jax
 
 from reforma_jax import tasks
+from reforma_jax.fields import coerce
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rl.ppo import PPOConfig
 
@@ -24,6 +25,7 @@ LATENT_DIM = 8  # z_t ∈ R^8 (paper §III-C)
 # (3.9M env steps each) cut trained PPO's hover return by a third (0.4: −13 %), so the rule's fallback applies.
 ALPHA_TRAIN = 0.4
 PPO_FIELDS = tuple(f.name for f in dataclasses.fields(PPOConfig))
+_PPO_DEFAULTS = {f.name: f.default for f in dataclasses.fields(PPOConfig)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,6 +153,9 @@ class TrainConfig:
         return cls(ppo=PPOConfig(**ppo), **d)
 
 
+_TOP_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+
+
 def _tuplify(d: dict) -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
@@ -209,13 +214,13 @@ def build_config(preset: str, overrides: dict[str, Any], env_shards: int = 1) ->
             k = k[4:]
             if k not in PPO_FIELDS:
                 raise ValueError(f"unknown PPO option {key!r}; valid: {', '.join(PPO_FIELDS)}")
-            ppo[k] = val
+            ppo[k] = coerce(key, val, _PPO_DEFAULTS[k])
         elif k.startswith("task."):
-            task_over[k[5:]] = val
+            task_over[k[5:]] = val  # checked against the task's own fields by tasks.task_config
         elif k in top:
-            base[k] = val
+            base[k] = val if k == "worst_k" else coerce(key, val, _TOP_DEFAULTS[k])  # worst_k may be "30%"
         elif k in PPO_FIELDS:
-            ppo[k] = val
+            ppo[k] = coerce(key, val, _PPO_DEFAULTS[k])
         else:
             raise ValueError(f"unknown option {key!r}; valid: {', '.join(sorted(top))}, PPO fields "
                              f"({', '.join(PPO_FIELDS)}) or task.<field>")
@@ -240,7 +245,4 @@ def build_config(preset: str, overrides: dict[str, Any], env_shards: int = 1) ->
         while n > step and (n % step or (n * int(base.get("unroll", 1))) % mb):
             n -= 1
         base["num_envs"] = n
-    for k in ("actor_hidden", "critic_hidden"):
-        if isinstance(ppo.get(k), int):
-            ppo[k] = (ppo[k],)
     return TrainConfig(ppo=PPOConfig(**ppo), task_overrides=tuple(sorted(task_over.items())), **base)

@@ -106,7 +106,9 @@ def test_rarl_is_the_m1_case_and_crn_scoring():
 
 def test_learned_adversary_lowers_frozen_protagonist_return():
     """A fresh adversary trained briefly against a frozen policy lowers its deterministic return. (CPU-sized:
-    2 s episodes starting at the target, nominal drone, α = 0.8.)"""
+    2 s episodes starting at the target, nominal drone, α = 0.8.) Margin, measured over 6 seeds of the protagonist,
+    adversary and episodes (2-core AMD EPYC, jax 0.10.2): the drop was 0.093–0.146 (mean 0.128, sd 0.020); the
+    test asks for 0.05."""
     env = tasks.make("hover", randomize=False, episode_s=2.0, start_halfwidth=0.0)
     cfg = ppo.PPOConfig(num_minibatches=2, num_epochs=4, actor_hidden=(16, 16), critic_hidden=(16, 16), lr=3e-3)
     prot = Policy(networks.init_params(jax.random.PRNGKey(1), tasks.OBS_DIM, 0, tasks.ACT_DIM, cfg.network))

@@ -122,6 +122,9 @@ def _synthetic(key, n, H=40):
 
 
 def test_rho_fits_z_on_synthetic_history():
+    """ρ fits a z that is a function of the history. Margin, measured over 5 seeds of ρ's init, the training and the
+    held-out data (2-core AMD EPYC, jax 0.10.2): held-out MSE fell to 0.020–0.025 of its initial value; the test
+    asks for < 0.3."""
     prot = _prot()
     st = rma.init_adapt(jax.random.PRNGKey(3), 40, 8, "reforma", 3e-3)
     w_test, z_test = _synthetic(jax.random.PRNGKey(123), 256)
@@ -173,6 +176,9 @@ def _rf(**over):
 
 
 def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
+    """Phase 2 resumes bit for bit and lowers ρ's MSE. Margin of the MSE check, measured over 5 seeds of this
+    config (2-core AMD EPYC, jax 0.10.2): the mean of the last two iterations' MSE was 0.40–0.60 of the first two's;
+    the test asks for < 1."""
     cfg = _rf()
     d = tmp_path / "rf"
     # max_chunks counts per phase: phase 1 (2 chunks) completes, phase 2 (3 chunks) stops after 2: no policy yet

@@ -33,6 +33,11 @@ def _tiny(**over):
     (["hover", "--set", "lr=-1"], "lr > 0"),
     (["hover", "--set", "warp_speed=9"], "unknown option 'warp_speed'"),
     (["hover", "--seeds", "0"], "seeds must be >= 1"),
+    (["hover", "--set", "lr=oops"], "option 'lr' expects a number, got 'oops'"),
+    (["hover", "--set", "num_envs=1.5"], "option 'num_envs' expects an integer, got 1.5"),
+    (["hover", "--set", "actor_hidden=32,x"], "option 'actor_hidden' expects a comma-separated list of integers"),
+    (["hover", "--set", "task.ctrl_hz=fast"], "option 'task.ctrl_hz' expects an integer, got 'fast'"),
+    (["hover", "--set", "normalize_advantages=1"], "option 'normalize_advantages' expects true or false, got 1"),
 ])
 def test_bad_cli_input_is_a_clear_error(argv, msg, capsys):
     with pytest.raises(SystemExit) as e:
@@ -110,25 +115,34 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(tmp_path):
 
 # --- learning -------------------------------------------------------------------------------------------------
 def test_tiny_hover_run_learns(tmp_path):
-    """A small CPU run (the CLI, in a subprocess) lifts the deterministic normalized return clearly above the
-    untrained policy's. The subprocess compiles with XLA's default optimization: this test is mostly run time, and
-    conftest turns LLVM's expensive passes off for the compile-bound rest of the suite."""
+    """A small CPU run of 2 seeds (the CLI, in a subprocess) lifts the deterministic normalized return above the
+    untrained policies', compared on the same evaluation episodes.
+
+    Margin, measured with this config (2-core AMD EPYC, jax 0.10.2, mujoco 4.2.0; `--seeds 8`): the gain over the
+    untrained policy of each seed after 0.8M env steps was 0.056–0.126 (mean 0.090, sd 0.026), and 0.038–0.169 over
+    every evaluation from 0.6M to 1.6M steps. The run is chaotic: XLA:CPU code generation differs from host to host,
+    so a host acts like another seed. The test asserts a mean gain over 2 seeds above 0.03 (2.3 sd of one seed,
+    3.3 sd of a 2-seed mean, below the mean gain) and that each seed gains. The subprocess compiles with XLA's
+    default optimization: this test is mostly run time, and conftest turns LLVM's expensive passes off for the
+    compile-bound rest of the suite."""
     sets = {"unroll": "16", "iters_per_chunk": "49", "eval_episodes": "64", "checkpoint_every": "100", "lr": "1e-3",
             "actor_hidden": "32,32", "critic_hidden": "64,64", "num_minibatches": "4", "num_epochs": "4"}
     over = {k: parse_value(v) for k, v in sets.items()}
-    cfg = build_config("tiny", {"num_envs": 128, "total_steps": 800_000, **over})
+    cfg = build_config("tiny", {"num_envs": 128, "total_steps": 800_000, "seeds": 2, **over})
     tr = train.make_train(cfg)
-    keys = jax.random.split(jax.random.PRNGKey(7), cfg.eval_episodes)
-    untrained = jax.jit(lambda k: tr.evaluate(tr.init(jax.random.PRNGKey(0)), k))(keys)
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)  # the run's own episodes
+    ev = jax.jit(lambda k: jnp.mean(tr.evaluate(tr.init(k), keys)))
+    untrained = np.array([float(ev(k)) for k in train.seed_keys_for(cfg)])
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(("--xla_backend_opt",
                                                                                                "--xla_llvm_disable")))
     cmd = [sys.executable, "-m", "reforma_jax.train", "hover", "--method", "ppo", "--preset", "tiny", "--num-envs",
-           "128", "--steps", "800000", "--out", str(tmp_path / "learn"), "--no-progress",
+           "128", "--steps", "800000", "--seeds", "2", "--out", str(tmp_path / "learn"), "--no-progress",
            *[a for k, v in sets.items() for a in ("--set", f"{k}={v}")]]
     p = subprocess.run(cmd, env={**os.environ, "XLA_FLAGS": flags}, capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     s = json.loads((tmp_path / "learn" / "summary.json").read_text())
     assert json.loads((tmp_path / "learn" / "config.json").read_text()) == cfg.to_dict()  # the same run as `cfg`
-    print(f"\nuntrained {float(untrained.mean()):.3f} → trained {s['normalized_return_mean']:.3f} "
+    gain = np.asarray(s["normalized_return_per_seed"]) - untrained
+    print(f"\nuntrained {untrained.round(3)} → trained {np.round(s['normalized_return_per_seed'], 3)} "
           f"after {s['env_steps_per_seed']:,} env steps ({s['wall_s']:.0f} s)")
-    assert s["normalized_return_mean"] > float(untrained.mean()) + 0.08
+    assert gain.mean() > 0.03 and gain.min() > 0, gain

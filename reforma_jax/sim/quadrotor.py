@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.resources
 import math
 from pathlib import Path
 
@@ -23,7 +24,8 @@ from mujoco import mjx
 from reforma_jax.sim import control as C
 from reforma_jax.sim import params as P
 
-ASSET = Path(__file__).resolve().parents[2] / "assets" / "quadrotor.xml"
+# The repository's top-level assets/ is the package reforma_jax.assets (pyproject.toml), in a wheel and editable alike.
+ASSET = Path(str(importlib.resources.files("reforma_jax.assets").joinpath("quadrotor.xml")))
 DRONE_BODY = "drone"
 
 

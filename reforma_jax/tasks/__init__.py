@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from reforma_jax.fields import coerce
 from reforma_jax.sim.params import Ranges
 from reforma_jax.sim.quadrotor import SimConfig
 from reforma_jax.tasks.base import ACT_DIM, OBS_DIM, STATE_DIM, Env, EnvState, TaskConfig, alpha_at
@@ -33,6 +34,8 @@ def task_config(name: str, **overrides) -> TaskConfig:
     unknown = set(overrides) - _SIM_FIELDS - _TASK_FIELDS
     if unknown:
         raise ValueError(f"unknown task option(s) {sorted(unknown)}; valid: {sorted(_SIM_FIELDS | _TASK_FIELDS)}")
+    overrides = {k: coerce(f"task.{k}", v, getattr(cfg.sim if k in _SIM_FIELDS else cfg, k))
+                 for k, v in overrides.items()}
     sim = {k: overrides.pop(k) for k in list(overrides) if k in _SIM_FIELDS}
     if sim:
         overrides["sim"] = dataclasses.replace(cfg.sim, **sim)

@@ -1,0 +1,45 @@
+"""The package as a user gets it: the wheel carries the MJCF and flies outside the repository; a first import is
+quiet."""
+
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+FLY = """
+import jax, jax.numpy as jnp, reforma_jax
+from reforma_jax import tasks
+env = tasks.make("gate")
+s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
+s = jax.vmap(env.step)(s, jnp.zeros((2, 4)))
+print(reforma_jax.__file__, float(s.obs[0, 2]))
+"""
+
+
+def test_wheel_holds_the_mjcf_and_flies_from_another_folder(tmp_path):
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(tmp_path / "dist"), str(ROOT)],
+                   check=True, capture_output=True, timeout=300)
+    (wheel,) = (tmp_path / "dist").glob("reforma_jax-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "reforma_jax/assets/quadrotor.xml" in names, names
+    for init in (ROOT / "reforma_jax").rglob("__init__.py"):  # pyproject.toml lists the packages by hand
+        assert init.relative_to(ROOT).as_posix() in names, f"{init.parent.name} is missing from pyproject's packages"
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(wheel)],
+                   check=True, capture_output=True, timeout=300)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    p = subprocess.run([sys.executable, "-c", FLY], cwd=elsewhere, env={**os.environ, "PYTHONPATH": str(site)},
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    file, z = p.stdout.split()
+    assert Path(file).is_relative_to(site) and 0.2 < float(z) < 0.4  # the installed copy, gate start z ≈ 0.3
+
+
+def test_first_import_prints_no_third_party_noise():
+    p = subprocess.run([sys.executable, "-c", "import reforma_jax.tasks, reforma_jax.train"], capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0 and p.stdout == "" and "warp" not in p.stderr, (p.stdout, p.stderr)

@@ -1,4 +1,4 @@
-"""Multi-device scaling of training (issue 8): env steps/s and wall time of the same training run on 1, 2, 4, 8
+"""Multi-device scaling of training: env steps/s and wall time of the same training run on 1, 2, 4, 8
 devices (the env batch sharded over them, reforma_jax/sharding.py). Counts above `jax.local_device_count()` are
 skipped.
 

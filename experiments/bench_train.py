@@ -1,4 +1,4 @@
-"""End-to-end PPO benchmarks (issue 3), one script so they share one device session:
+"""End-to-end PPO benchmarks, one script so they share one process and its compiled programs:
 
   A. hover, 1 seed, GPU preset, deterministic evaluation after every chunk: wall time (compile included) until
      the normalized return reaches 0.88 without disturbance, with Table I randomization, parity environment.
@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--tasks", default="hover,gate")
     ap.add_argument("--out", default=os.environ.get("OUT", "bench_out"))
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--rolah", action="store_true", help="also ROLAH on hover, 1 seed, same budget (issue 4)")
+    ap.add_argument("--rolah", action="store_true", help="also ROLAH on hover, 1 seed, same budget")
     args = ap.parse_args()
     out = Path(args.out)
     extra = {k: parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}

@@ -67,7 +67,7 @@ def train_fresh(cfg: TrainConfig, run_dir: Path, label: str = "", *, resume: boo
     """Train `cfg` into an emptied `run_dir`; → the summary without per-phase details, plus the config.
 
     resume: if `run_dir` already holds this config's run, continue it from its checkpoint, or, when it finished,
-    return its summary without training (a stopped device call picks up where it was)."""
+    return its summary without training (a stopped run picks up where it was)."""
     label = label or f"{cfg.task}/{cfg.method}"
     done = run_dir / "summary.json"
     if resume and checkpoint.latest_step(run_dir / "checkpoints") is not None:
@@ -112,7 +112,7 @@ def condition_cache(path: Path | None, key: dict[str, Any]) -> Iterator[tuple[di
     """(conditions, save): a dict of finished evaluation conditions ({condition: per-seed returns}, for
     `evaluate_policies(out=conditions, on_condition=save)`), kept in the JSON file `path` (atomically: by `save()`
     after every condition, since a process killed while the GPU is busy runs no handler, and again on leaving) so
-    that a stopped device call, or another process, need not evaluate them again. `key` (run, episodes, seed,
+    that a stopped run, or another process, need not evaluate them again. `key` (run, episodes, seed,
     attack budget, condition list) must match the file's, else it is a clear error; the file also records where
     each of its conditions was computed.
 

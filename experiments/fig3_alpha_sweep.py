@@ -3,7 +3,7 @@ past REFORMA's training range [0, 1.2 α_train] — on hover and gate.
 
     PYTHONUNBUFFERED=1 python experiments/fig3_alpha_sweep.py --tasks hover,gate --seeds 3 --steps 2e7 --adapt-steps 5e6
     python experiments/fig3_alpha_sweep.py --runs runs/hover-reforma runs/hover-reforma-n   # existing runs
-    python experiments/fig3_alpha_sweep.py --previous experiments/results/fig3_alpha_sweep.json --tasks gate ...
+    python experiments/fig3_alpha_sweep.py --previous experiments/results/figures/fig3_alpha_sweep.json --tasks gate ...
     python experiments/fig3_alpha_sweep.py --preset tiny --out /tmp/fig3                    # CPU smoke (~1–2 min)
 
 Without --runs it trains each of --methods on each of --tasks (--seeds seeds vmapped per run) into --work. Every
@@ -11,9 +11,9 @@ seed's deployed policy is evaluated with `reforma_jax.evaluate` on the same --ep
 numbers across methods): for each α = --alphas × α_train > 0 the strongest of --adv-seeds fresh adversaries trained
 against the frozen policy at that α (--adv-iters × --adv-envs × 32 env steps each); α = 0 is the undisturbed
 return (NR-MDP mixing with α = 0 executes a^p exactly). --budget-s stops starting new tasks; --previous keeps the
-tasks of an earlier result (same settings), so a second call can add the other task. --parts DIR keeps each run's
+tasks of an earlier result (same settings), so a second process can add the other task. --parts DIR keeps each run's
 finished conditions in DIR/<run dir name>.json as they finish (also when interrupted): processes that each evaluate
-one run fill it side by side, a stopped call resumes at the next α, and a last call with every run and the same
+one run fill it side by side, a stopped process resumes at the next α, and a last one with every run and the same
 --parts only merges (it evaluates nothing that is there, and reports the devices that computed it). Writes
 `fig3_alpha_sweep.{json,md,png}` to --out and prints the table last.
 """
@@ -65,7 +65,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--previous", default=None, help="an earlier fig3_alpha_sweep.json whose tasks are kept")
     ap.add_argument("--parts", default=None, metavar="DIR", help="keep each run's finished conditions here (resume)")
     ap.add_argument("--budget-s", type=float, default=1e9, help="start no new task past this wall time")
-    ap.add_argument("--out", default="experiments/results")
+    ap.add_argument("--out", default="experiments/results/figures")
     return ap
 
 

@@ -67,7 +67,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--adv-envs", type=int, default=None)
     ap.add_argument("--adv-episodes", type=int, default=None, help="episodes that pick the strongest adversary")
     ap.add_argument("--seed", type=int, default=0, help="seed of the adversaries and the evaluation episodes")
-    ap.add_argument("--out", default="experiments/results")
+    ap.add_argument("--out", default="experiments/results/figures")
     return ap
 
 

@@ -3,15 +3,15 @@ run the whole evaluation suite (`reforma_jax.evaluate`) on the same episodes for
 
 One process, everything (train → evaluate → table):
 
-    PYTHONUNBUFFERED=1 python experiments/paper_tables.py all --task hover --out experiments/results
+    PYTHONUNBUFFERED=1 python experiments/paper_tables.py all --task hover --out experiments/results/tables
 
-Or in stages, so one GPU session can run several processes side by side and a later session can pick up the
-trained policies (what the committed tables did; see their `commands`):
+Or in stages, so several processes can share one GPU side by side and a later process can pick up the trained
+policies (what the committed tables did; see their `commands`):
 
     python experiments/paper_tables.py train --task hover --methods ppo,rarl,rolah --keep $OUT/runs
     python experiments/paper_tables.py evaluate --task hover --runs $OUT/runs --methods ppo \
         --part $OUT/parts/hover_ppo.json
-    python experiments/paper_tables.py table --task hover --runs runs --parts parts --out experiments/results
+    python experiments/paper_tables.py table --task hover --runs runs --parts parts --out experiments/results/tables
 
 `train` keeps of each run what evaluation and the record need (config, summary, exported policies, curves and, for
 REFORMA, the phase-2 latent diagnostics), not the checkpoints. `evaluate` writes one part per method: the episodes
@@ -121,7 +121,7 @@ def _budget(args) -> evaluate.AttackBudget:
 
 def evaluate_methods(args, runs: Path, part: Path | None = None) -> dict[str, Any]:
     """One part: the suite on the given methods' runs (common random numbers: the episodes and adversary seeds
-    depend on the evaluation seed only). `part`: rewritten (atomically) after every condition, so a call killed
+    depend on the evaluation seed only). `part`: rewritten (atomically) after every condition, so a process killed
     while the GPU computes loses at most the condition it was on."""
     t0 = time.perf_counter()
     stamp = {"command": common.command(None, "paper_tables.py"), "versions": versions()}
@@ -287,7 +287,7 @@ def main() -> None:
     ap.add_argument("--resume", action="store_true",
                     help="train: continue runs of the same config found in --work (skip finished ones)")
     ap.add_argument("--deadline-s", type=float, default=float("inf"), help="train: start no method past this time")
-    ap.add_argument("--out", default="experiments/results")
+    ap.add_argument("--out", default="experiments/results/tables")
     args = ap.parse_args()
     # `timeout`: evaluation keeps what finished (a part marks itself interrupted); training wants SIGINT (`timeout -s
     # INT`), which finishes the running chunk and saves a checkpoint

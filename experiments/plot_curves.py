@@ -1,6 +1,6 @@
 """Redraw the committed hover learning curve (deterministic evaluation after every chunk) from bench_train.json.
 
-    python experiments/plot_curves.py experiments/results/issue3_h200/bench_train.json
+    python experiments/plot_curves.py experiments/results/bench/bench_train.json
 """
 
 import json

@@ -1,4 +1,4 @@
-"""Train every method on one task (seeds vmapped) and measure what issues 4 and 5 ask for, in one GPU session.
+"""Train every method on one task (seeds vmapped) and compare them in one process.
 
 For each method: normalized return (deterministic, no disturbance) per seed; the return under a fresh learned
 adversary at α_train (rl/attack.py: the strongest of --adv-seeds adversaries, each trained for --adv-iters PPO
@@ -90,7 +90,7 @@ def main() -> None:
             print(f"{args.task}/{method}: {s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} "
                   f"undisturbed, {s['learned_alpha_train']['mean']:.3f} learned α={ALPHA_TRAIN}; wall "
                   f"{s['wall_s']:.0f} s, train {s['train_s']:.0f} s; {lat}", flush=True)
-        except Exception as e:  # keep the other rows of a device session
+        except Exception as e:  # one failed method keeps the other rows
             import traceback
 
             traceback.print_exc()

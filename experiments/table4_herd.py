@@ -2,7 +2,7 @@
 herd, evaluated on no disturbance, noiseX and a fresh learned adversary at α_train, next to the paper's values.
 
     PYTHONUNBUFFERED=1 python experiments/table4_herd.py --seeds 3 --steps 2e7 --budget-s 480 --out $OUT
-    python experiments/table4_herd.py --previous experiments/results/table4_hover.json --seeds 3 --steps 2e7 ...
+    python experiments/table4_herd.py --previous experiments/results/tables/table4_hover.json --seeds 3 --steps 2e7 ...
     python experiments/table4_herd.py --previous a/table4_hover.json b/table4_hover.json --budget-s 0  # merge only
     python experiments/table4_herd.py --preset tiny --out /tmp/table4                 # CPU smoke run (~1–2 min)
 
@@ -10,9 +10,9 @@ Each (m, k) trains ROLAH with --seeds seeds vmapped in one program (k = round(sh
 --runs/<m>_<k> (a finished run there with the same config is reused, not retrained), then evaluates every seed's
 deployed policy with `reforma_jax.evaluate` on the same --episodes episodes for every configuration (common random
 numbers): no disturbance, noiseX, and the strongest of --adv-seeds fresh adversaries trained at α_train (the paper's
-"learned α = 0.01" is its α_train). A full grid does not fit one 10-minute GPU call: --budget-s stops starting new
-configurations, and --previous merges the configurations of an earlier partial result (same settings), so
-repeated calls fill the table. Writes `table4_hover.{json,md}` to --out and prints the table last.
+"learned α = 0.01" is its α_train). --budget-s stops starting new configurations past a wall time, and --previous
+merges the configurations of an earlier partial result (same settings), so the grid can be filled over several
+processes. Writes `table4_hover.{json,md}` to --out and prints the table last.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--previous", nargs="+", default=[], metavar="JSON",
                     help="earlier (partial) table4_hover.json files to merge (e.g. grid parts run side by side)")
     ap.add_argument("--budget-s", type=float, default=1e9, help="start no new configuration past this wall time")
-    ap.add_argument("--out", default="experiments/results")
+    ap.add_argument("--out", default="experiments/results/tables")
     return ap
 
 

@@ -68,14 +68,15 @@ def test_fig4_script_and_both_notebooks(tiny_reforma_run, tmp_path, monkeypatch)
         import fig4_latent
     finally:
         sys.path.remove(str(ROOT / "experiments"))
-    results = tmp_path / "results"
+    results = tmp_path / "results"  # laid out as experiments/results: tables/, figures/, bench/
+    figures = results / "figures"
     res = fig4_latent.main(["--run", str(tiny_reforma_run), "--adversary", "herd", "--preset", "tiny",
                             "--every", STAIR["REFORMA_NB_EVERY"], "--stair-episodes", STAIR["REFORMA_NB_STAIR"],
-                            "--calib-episodes", STAIR["REFORMA_NB_CALIB"], "--out", str(results)])
+                            "--calib-episodes", STAIR["REFORMA_NB_CALIB"], "--out", str(figures)])
     assert res["steps"] == 96 and len(res["z_hat"]) == 96 and len(res["z_hat"][0]) == 8 and res["has_z"]
     assert res["schedule"][15] == 0.0 and res["schedule"][16] == pytest.approx(0.1)
-    assert (results / "fig4_latent_gate.png").stat().st_size > 1000
-    assert json.loads((results / "fig4_latent_gate.json").read_text())["per_level"][1]["alpha"] == pytest.approx(0.1)
+    assert (figures / "fig4_latent_gate.png").stat().st_size > 1000
+    assert json.loads((figures / "fig4_latent_gate.json").read_text())["per_level"][1]["alpha"] == pytest.approx(0.1)
 
     out = tmp_path / "nb_out"
     nb = _execute("latent_z.ipynb", {"REFORMA_RUN_DIR": str(tiny_reforma_run), "REFORMA_NB_OUT": str(out), **STAIR},
@@ -88,13 +89,14 @@ def test_fig4_script_and_both_notebooks(tiny_reforma_run, tmp_path, monkeypatch)
     for p in committed.glob("**/*.json"):
         (results / p.relative_to(committed)).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(p, results / p.relative_to(committed))
-    for p in results.glob("table[23]_*.json"):  # the missing-file path is what this test checks
+    for p in results.glob("tables/table[23]_*.json"):  # the missing-file path is what this test checks
         p.unlink()
-    for name in ("table4_hover.json", "fig3_alpha_sweep.json"):
-        shutil.copy(ROOT / "tests" / "data" / f"tiny_{name}", results / name)
+    for name in ("tables/table4_hover.json", "figures/fig3_alpha_sweep.json"):
+        (results / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / "tests" / "data" / f"tiny_{Path(name).name}", results / name)
     nb = _execute("results.ipynb", {"REFORMA_RESULTS_DIR": str(results), "REFORMA_NB_OUT": str(out)}, monkeypatch)
     text = _text(nb)
-    assert "note: no table[23]_*.json" in text  # a missing result is a note, not an error
+    assert "note: no tables/table[23]_*.json" in text  # a missing result is a note, not an error
     assert "| m | k |" in str([c.get("outputs") for c in nb.cells])  # Table IV was redrawn
     assert (out / "fig3_alpha_sweep.png").is_file() and (out / "fig4_latent_gate.png").is_file()
     assert _images(nb) >= 2

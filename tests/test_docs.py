@@ -1,0 +1,39 @@
+"""The tracked docs, notebooks and Python sources describe the software and its results, not how they were made:
+no numbered work sessions and no logs of asking for machines (git keeps the history). Nothing is skipped, this
+file included: the pattern below is written so that it does not match itself."""
+
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PATTERNS = ["README.md", "BENCHMARKS.md", "docs/**", "experiments/**/*.md", "experiments/notebooks/*.ipynb",
+            "*.py", "**/*.py"]
+FORBIDDEN = re.compile(r"session [0-9]|device\s+request", re.IGNORECASE)
+
+
+def _tracked() -> list[Path]:
+    try:
+        out = subprocess.run(["git", "ls-files", "-z", "--", *PATTERNS], cwd=ROOT, capture_output=True, check=True)
+    except (OSError, subprocess.CalledProcessError) as e:  # no git, or not a checkout: the check cannot run
+        pytest.fail(f"git ls-files failed in {ROOT}: {e}")
+    return sorted({ROOT / p for p in out.stdout.decode().split("\0") if p and (ROOT / p).is_file()})
+
+
+def test_docs_are_found():
+    files = {p.relative_to(ROOT).as_posix() for p in _tracked()}
+    assert files, "git ls-files found none of the docs"
+    for must in ("README.md", "BENCHMARKS.md", "docs/DECISIONS.md", "experiments/results/README.md",
+                 "experiments/notebooks/results.ipynb", "tests/test_docs.py"):
+        assert must in files
+
+
+def test_no_process_history_in_docs():
+    hits = []
+    for path in _tracked():
+        for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            if FORBIDDEN.search(line):
+                hits.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()[:120]}")
+    assert not hits, "process history in tracked docs:\n" + "\n".join(hits)

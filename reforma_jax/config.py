@@ -20,7 +20,7 @@ REFORMA_METHODS = ("reforma", "reforma-n")  # two phases: μ + π + herd, then �
 HERD_DEFAULTS = {"ppo": (0, 0), "rarl": (1, 1), "rolah": (10, "30%"), "reforma": (10, "30%"),
                  "reforma-n": (10, "30%")}
 LATENT_DIM = 8  # z_t ∈ R^8 (paper §III-C)
-# α_train (DESIGN §6), from experiments/results/alpha_calibration.json (H200, `experiments/calibrate_alpha.py
+# α_train (DESIGN §6), from experiments/results/figures/alpha_calibration.json (H200, `experiments/calibrate_alpha.py
 # --adv-seeds 3 --adv-iters 60`): no α of the grid {0.01 … 0.4} let the strongest of 3 fresh learned adversaries
 # (3.9M env steps each) cut trained PPO's hover return by a third (0.4: −13 %), so the rule's fallback applies.
 ALPHA_TRAIN = 0.4

@@ -22,6 +22,7 @@ from pathlib import Path
 import jax
 
 from reforma_jax.config import build_config, parse_value
+from reforma_jax.rundir import RunDir
 from reforma_jax.train import run, versions
 
 
@@ -44,7 +45,7 @@ def main() -> None:
         d = out / name
         shutil.rmtree(d, ignore_errors=True)
         s = run(cfg, d, progress=False)
-        evals = json.loads((d / "evals.json").read_text())
+        evals = json.loads(RunDir(d).phase("phase1").evals.read_text())
         s["evals"] = evals
         results["runs"][name] = s
         (out / "bench_train.json").write_text(json.dumps(results, indent=2))

@@ -24,6 +24,7 @@ from reforma_jax import tasks
 from reforma_jax.config import build_config
 from reforma_jax.policy import act_fn, load_policy
 from reforma_jax.rl import attack, ppo, rollout
+from reforma_jax.rundir import RunDir
 from reforma_jax.train import run, versions
 
 GRID = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.4)
@@ -45,7 +46,7 @@ def main() -> None:
     run_dir = Path(args.run_dir) if args.run_dir else Path("/tmp/calib_ppo_hover")
     if not args.run_dir:
         run(build_config(args.preset, {"task": "hover"}), run_dir, progress=False)
-    prot, _ = load_policy(run_dir / "policy_seed0")
+    prot, _ = load_policy(RunDir(run_dir).policy(0))
     print(f"protagonist loaded from {run_dir} ({time.perf_counter() - t0:.0f} s)", flush=True)
     env = tasks.make("hover")
     cfg = ppo.PPOConfig(num_minibatches=4)

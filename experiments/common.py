@@ -13,8 +13,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from reforma_jax import checkpoint, evaluate, train
+from reforma_jax import checkpoint, evaluate, methods, train
 from reforma_jax.config import TrainConfig, build_config
+from reforma_jax.rundir import RunDir
 from reforma_jax.runlog import versions, write_json
 
 
@@ -52,11 +53,11 @@ def load_previous(ap: argparse.ArgumentParser, path: str | None, settings: dict[
 
 def method_config(preset: str, task: str, method: str, *, seeds: int, steps: float, adapt_steps: float | None = None,
                   controller: str = "parity", **extra: Any) -> TrainConfig:
-    """A method's config for an experiment: the phase-2 budget applies to REFORMA(-n) only; on the tiny preset,
-    1-s episodes (the herd's scoring runs whole episodes sequentially)."""
+    """A method's config for an experiment: the phase-2 budget applies to methods with a phase 2 only; on the tiny
+    preset, 1-s episodes (the herd's scoring runs whole episodes sequentially)."""
     over = {"task": task, "method": method, "seeds": seeds, "total_steps": int(steps), "controller": controller,
             **extra}
-    if method.startswith("reforma") and adapt_steps is not None:
+    if methods.get(method).adaptation is not None and adapt_steps is not None:
         over["adapt_steps"] = int(adapt_steps)
     if preset == "tiny":
         over.setdefault("task.episode_s", 1.0)
@@ -69,12 +70,11 @@ def train_fresh(cfg: TrainConfig, run_dir: Path, label: str = "", *, resume: boo
     resume: if `run_dir` already holds this config's run, continue it from its checkpoint, or, when it finished,
     return its summary without training (a stopped run picks up where it was)."""
     label = label or f"{cfg.task}/{cfg.method}"
-    done = run_dir / "summary.json"
-    if resume and checkpoint.latest_step(run_dir / "checkpoints") is not None:
-        saved = json.loads((run_dir / "config.json").read_text())
-        if saved != cfg.to_dict():
+    rd = RunDir(run_dir)
+    if resume and checkpoint.latest_step(rd.phase("phase1").checkpoints) is not None:
+        if rd.read_config().to_dict() != cfg.to_dict():
             raise SystemExit(f"error: {run_dir} holds a run of another config; it cannot be resumed")
-        if done.is_file() and (prev := json.loads(done.read_text())).get("deployed") and not prev["interrupted"]:
+        if (prev := rd.read_summary()) is not None and prev.get("deployed") and not prev["interrupted"]:
             print(f"{label}: already trained in {run_dir}", flush=True)
             s = prev
         else:

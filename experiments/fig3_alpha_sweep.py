@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from reforma_jax import evaluate
-from reforma_jax.config import ALPHA_TRAIN, TrainConfig
+from reforma_jax.config import ALPHA_TRAIN
+from reforma_jax.rundir import RunDir
 from reforma_jax.runlog import versions
 
 import common
@@ -97,7 +98,7 @@ def main(argv: list[str] | None = None) -> dict:
     plan: dict[str, list[tuple[str, Path | None, dict | None]]] = {}
     if args.runs:
         for r in args.runs:
-            cfg = TrainConfig.from_dict(json.loads((Path(r) / "config.json").read_text()))
+            cfg = RunDir(r).read_config()
             plan.setdefault(cfg.task, []).append((cfg.method, Path(r), None))
     else:
         for task in args.tasks.split(","):

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reforma_jax import latent, tasks
+from reforma_jax import latent, methods, tasks
 from reforma_jax.config import ALPHA_TRAIN
 from reforma_jax.runlog import versions
 
@@ -48,7 +48,7 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="gate")
     ap.add_argument("--controller", default="parity")
-    ap.add_argument("--method", default="reforma", choices=("reforma", "reforma-n"))
+    ap.add_argument("--method", default="reforma", choices=[m.name for m in methods.METHODS.values() if m.adaptation])
     ap.add_argument("--preset", default="gpu", choices=tuple(DEFAULTS), help="training preset and knob defaults")
     ap.add_argument("--run", default=None, help="an existing REFORMA run dir (skips training)")
     ap.add_argument("--work", default="/tmp/fig4_runs", help="where a trained run goes")

@@ -33,13 +33,14 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from reforma_jax import evaluate
+from reforma_jax import evaluate, methods
 from reforma_jax.latent import latent_diagnostics
+from reforma_jax.rundir import RunDir
 from reforma_jax.runlog import check_writable, versions, write_json
 
 import common
 
-METHODS = ("ppo", "rarl", "rolah", "reforma", "reforma-n")
+METHODS = methods.names()  # table order: the methods table's (reforma_jax/methods.py)
 # The paper's Tables II and III (conditions named as in reforma_jax.evaluate; learned rows at its literal α).
 _ROWS = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ", "learned@0.005", "learned@0.01",
          "learned@0.015", "noise", "random", "learned", "overall")
@@ -54,9 +55,6 @@ _PAPER = {
              (0.18, 0.20, 0.34, 0.41), (0.11, 0.15, 0.12, 0.25), (0.74, 0.73, 0.84, 0.82), (0.39, 0.64, 0.70, 0.70),
              (0.17, 0.21, 0.29, 0.39), (0.49, 0.56, 0.64, 0.66)),
 }
-# What a run keeps for evaluation and the record (no checkpoints: they hold the herd and optimizer states).
-_KEEP = ("config.json", "versions.json", "summary.json", "latent.json", "metrics.jsonl", "metrics_phase2.jsonl",
-         "evals.json", "evals_phase2.json", "learning_curve.png", "learning_curve_phase2.png")
 SIGNIFICANCE = ("none", "noise", "random", "learned", "overall")
 
 
@@ -96,22 +94,20 @@ def train_methods(args, keep: Path) -> bool:
             print(f"{name}/{method}: not kept (rerun with --resume to continue it)", flush=True)
             complete = False
             continue
-        if not (d / "train_command.txt").is_file() or not args.resume:
-            (d / "train_command.txt").write_text(common.command(None, "paper_tables.py") + "\n")
-        if cfg.is_reforma and not (args.resume and (d / "latent.json").is_file()):
+        rd = RunDir(d)
+        if not rd.command.is_file() or not args.resume:
+            rd.command.write_text(common.command(None, "paper_tables.py") + "\n")
+        if cfg.has_adaptation and not (args.resume and rd.latent.is_file()):
             lat = latent_diagnostics(cfg, d)
-            (d / "latent.json").write_text(json.dumps(lat, indent=2))
+            rd.latent.write_text(json.dumps(lat, indent=2))
             print(f"{name}/{method} phase 2: MSE {lat['mse_mean']:.3f} (var z {lat['z_var_mean']:.2f}), Spearman(α, "
                   f"ẑ) {lat['spearman_mean']:.2f} (z: {lat['spearman_privileged_z_mean']:.2f})", flush=True)
         if keep.resolve() != Path(args.work).resolve():
             dst = keep / d.name
             shutil.rmtree(dst, ignore_errors=True)
             dst.mkdir(parents=True)
-            for f in (*_KEEP, "train_command.txt"):
-                if (d / f).is_file():
-                    shutil.copy(d / f, dst / f)
-            for p in d.glob("policy_seed*"):
-                shutil.copytree(p, dst / p.name)
+            for f in RunDir(d).record():
+                shutil.copy(f, dst / f.name)
     return complete
 
 
@@ -185,17 +181,18 @@ def make_table(args, runs: Path, parts: list[dict[str, Any]], out: Path) -> dict
     training = {}
     for r in res["runs"]:
         d = runs / f"{name}_{r['method']}"
-        s = json.loads((d / "summary.json").read_text())
+        rd = RunDir(d)
+        s = rd.read_summary()
         rec = {k: v for k, v in s.items() if k not in ("phase1", "phase2")}
         # a resumed run's summary times only its last process (older summaries say so per phase only)
         rec["resumed"] = bool(any(s.get(p, {}).get("resumed_from_iteration") for p in ("phase1", "phase2"))
                               or s.get("resumed_from_iteration"))  # 0 / None: this process started the run
-        rec["config"] = json.loads((d / "config.json").read_text())
-        rec["versions"] = json.loads((d / "versions.json").read_text())
-        if (d / "train_command.txt").is_file():
-            rec["command"] = (d / "train_command.txt").read_text().strip()
-        if (d / "latent.json").is_file():
-            rec["latent"] = json.loads((d / "latent.json").read_text())
+        rec["config"] = json.loads(rd.config.read_text())
+        rec["versions"] = json.loads(rd.versions.read_text())
+        if rd.command.is_file():
+            rec["command"] = rd.command.read_text().strip()
+        if rd.latent.is_file():
+            rec["latent"] = json.loads(rd.latent.read_text())
         training[r["method"]] = rec
     res.update({"training": training, "evaluation": [{k: p[k] for k in ("command", "versions", "wall_s")}
                                                       | {"interrupted": bool(p.get("interrupted")),

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from reforma_jax import evaluate, tasks, train
+from reforma_jax import evaluate, methods, tasks, train
 from reforma_jax.config import ALPHA_TRAIN
 from reforma_jax.latent import latent_diagnostics
 from reforma_jax.runlog import versions
@@ -44,7 +44,7 @@ def learned_attack(task_cfg, run_dir: Path, alpha: float, args) -> tuple[np.ndar
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--task", default="hover")
-    ap.add_argument("--methods", default="ppo,rarl,rolah,reforma,reforma-n")
+    ap.add_argument("--methods", default=",".join(methods.names()))
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--steps", type=float, default=3e7)
     ap.add_argument("--adapt-steps", type=float, default=1e7)
@@ -82,7 +82,7 @@ def main() -> None:
                                         "strongest_per_seed": att.min(1).tolist(),
                                         "mean": float(att.min(1).mean()), "std": float(att.min(1).std()),
                                         "seconds": time.perf_counter() - t1}
-            if cfg.is_reforma:
+            if cfg.has_adaptation:
                 s["latent"] = latent_diagnostics(cfg, d)
             s["config"] = cfg.to_dict()
             res["runs"][method] = s

@@ -23,7 +23,9 @@ import time
 from pathlib import Path
 
 from reforma_jax import evaluate
+from reforma_jax.checkpoint import CheckpointError
 from reforma_jax.config import ALPHA_TRAIN
+from reforma_jax.rundir import RunDir
 from reforma_jax.runlog import versions
 
 import common
@@ -67,11 +69,12 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _reusable(run_dir: Path, cfg) -> bool:
-    if not (run_dir / "summary.json").is_file() or not (run_dir / "policy_seed0").is_dir():
+    rd = RunDir(run_dir)
+    if not rd.summary.is_file() or not rd.policy(0).is_file():
         return False
     try:
-        return json.loads((run_dir / "config.json").read_text()) == cfg.to_dict()
-    except (OSError, json.JSONDecodeError):
+        return rd.read_config().to_dict() == cfg.to_dict()
+    except (OSError, CheckpointError):
         return False
 
 
@@ -114,7 +117,7 @@ def main(argv: list[str] | None = None) -> dict:
                                    controller=args.controller, herd_size=m, worst_k=k_spec)
         run_dir = Path(args.runs) / f"hover_rolah_m{m}_k{cfg.worst_k}"
         if _reusable(run_dir, cfg):
-            s = json.loads((run_dir / "summary.json").read_text())
+            s = RunDir(run_dir).read_summary()
             s = {k: v for k, v in s.items() if k not in ("phase1", "phase2")} | {"config": cfg.to_dict()}
             print(f"m = {m}, k = {k_spec} ({cfg.worst_k}): reusing {run_dir}", flush=True)
         else:

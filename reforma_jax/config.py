@@ -8,18 +8,11 @@ from typing import Any
 
 import jax
 
-from reforma_jax import tasks
+from reforma_jax import methods, tasks
 from reforma_jax.fields import coerce
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rl.ppo import PPOConfig
 
-METHODS = ("ppo", "rarl", "rolah", "reforma", "reforma-n")
-DEFAULT_METHOD = "reforma"  # what `python -m reforma_jax.train hover` trains
-REFORMA_METHODS = ("reforma", "reforma-n")  # two phases: μ + π + herd, then ρ (rl/rma.py)
-# Herd defaults per method (DESIGN §7): (herd size m, worst k). PPO has no adversary.
-HERD_DEFAULTS = {"ppo": (0, 0), "rarl": (1, 1), "rolah": (10, "30%"), "reforma": (10, "30%"),
-                 "reforma-n": (10, "30%")}
-LATENT_DIM = 8  # z_t ∈ R^8 (paper §III-C)
 # α_train (DESIGN §6), from experiments/results/figures/alpha_calibration.json (H200, `experiments/calibrate_alpha.py
 # --adv-seeds 3 --adv-iters 60`): no α of the grid {0.01 … 0.4} let the strongest of 3 fresh learned adversaries
 # (3.9M env steps each) cut trained PPO's hover return by a third (0.4: −13 %), so the rule's fallback applies.
@@ -50,32 +43,34 @@ class TrainConfig:
     adapt_steps: int = 0  # REFORMA phase 2: env steps per seed that train ρ (one Adam step per env step)
     adapt_lr: float = 1e-3  # phase-2 Adam learning rate for ρ
     history_len: int = 300  # REFORMA: steps of (s, ā, a^p) history that ρ reads
+    latent_dim: int = 0  # z_t's size for a method with an encoder (REFORMA: 8, paper §III-C); else 0
+    encoder_hidden: tuple[int, ...] = (256, 128)  # the factor encoder μ's MLP (RMA's architecture)
     ppo: PPOConfig = PPOConfig()
     task_overrides: tuple[tuple[str, Any], ...] = ()  # extra TaskConfig fields, e.g. (("ctrl_hz", 30),)
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise ValueError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
-        if self.is_reforma:
+        spec = methods.get(self.method)  # a clear ValueError for an unknown method
+        if spec.encoder is not None and self.latent_dim < 1:
+            raise ValueError(f"method {self.method} needs latent_dim >= 1, got {self.latent_dim}")
+        if spec.encoder is None and self.latent_dim:
+            users = ", ".join(m.name for m in methods.METHODS.values() if m.encoder is not None)
+            raise ValueError(f"latent_dim is REFORMA's (a method with an encoder: {users}), not {self.method}'s")
+        if spec.adaptation is not None:
             from reforma_jax.rl.rma import MIN_HISTORY
 
-            if self.ppo.latent_dim < 1:
-                raise ValueError(f"method {self.method} needs latent_dim >= 1, got {self.ppo.latent_dim}")
             if int(self.adapt_steps) < 1:
                 raise ValueError(f"adapt-steps (phase 2) must be >= 1 for {self.method}, got {self.adapt_steps}")
             if int(self.history_len) < MIN_HISTORY:
                 raise ValueError(f"history-len must be >= {MIN_HISTORY} (ρ's convolutions), got {self.history_len}")
             if not self.adapt_lr > 0:
                 raise ValueError(f"adapt-lr must be > 0, got {self.adapt_lr}")
-        elif self.ppo.latent_dim:
-            raise ValueError(f"latent_dim is REFORMA's (method reforma or reforma-n), not {self.method}'s")
         for name in ("seeds", "total_steps", "num_envs", "unroll", "iters_per_chunk", "eval_episodes",
                      "checkpoint_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.method == "ppo" and self.herd_size:
-            raise ValueError("method ppo has no adversaries: use --method rarl or rolah for a herd")
-        if self.method != "ppo":
+        if spec.herd_size == 0 and self.herd_size:
+            raise ValueError(f"method {self.method} has no adversaries: use --method rarl or rolah for a herd")
+        if spec.herd_size:
             if self.herd_size < 1:
                 raise ValueError(f"herd-size must be >= 1, got {self.herd_size}")
             if not 1 <= self.worst_k <= self.herd_size:
@@ -106,19 +101,23 @@ class TrainConfig:
     def task_config(self, history: bool = False) -> tasks.TaskConfig:
         """The training env; `history`: with REFORMA's ring buffer for ρ (phase 2 and deployment)."""
         over = dict(self.task_overrides)
-        if self.method in ("rarl", "rolah"):  # fixed α in every episode
-            over.setdefault("alpha_range", (self.alpha, self.alpha))
-            over.setdefault("alpha_norm", max(self.alpha, 1e-6))
-        if self.is_reforma:  # α ~ U[0, 1.2 α_train] per episode (DESIGN §6); e_α spans that range
-            over.setdefault("alpha_range", (0.0, min(1.0, 1.2 * self.alpha)))
-            over.setdefault("alpha_norm", max(min(1.0, 1.2 * self.alpha), 1e-6))
-            if history:
-                over.setdefault("history_len", int(self.history_len))
+        if self.spec.herd_size:  # α per episode from the method's range (DESIGN §6); e_α spans that range
+            lo, hi = self.spec.alpha_range(self.alpha)
+            over.setdefault("alpha_range", (lo, hi))
+            over.setdefault("alpha_norm", max(hi, 1e-6))
+        if history and self.has_adaptation:
+            over.setdefault("history_len", int(self.history_len))
         return tasks.task_config(self.task, controller=self.controller, **over)
 
     @property
-    def is_reforma(self) -> bool:
-        return self.method in REFORMA_METHODS
+    def spec(self) -> methods.Method:
+        """This run's method record (reforma_jax/methods.py)."""
+        return methods.get(self.method)
+
+    @property
+    def has_adaptation(self) -> bool:
+        """A second phase trains the adaptation module ρ (REFORMA, REFORMA-n)."""
+        return self.spec.adaptation is not None
 
     @property
     def adapt_iters(self) -> int:
@@ -150,6 +149,8 @@ class TrainConfig:
         d = dict(d)
         ppo = {k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("ppo", {}).items()}
         d["task_overrides"] = tuple(sorted(_tuplify(d.get("task_overrides", {})).items()))
+        if "encoder_hidden" in d:
+            d["encoder_hidden"] = tuple(d["encoder_hidden"])
         return cls(ppo=PPOConfig(**ppo), **d)
 
 
@@ -224,17 +225,15 @@ def build_config(preset: str, overrides: dict[str, Any], env_shards: int = 1) ->
         else:
             raise ValueError(f"unknown option {key!r}; valid: {', '.join(sorted(top))}, PPO fields "
                              f"({', '.join(PPO_FIELDS)}) or task.<field>")
-    method = base.get("method", "ppo")
-    if method in HERD_DEFAULTS:
-        m_default, k_default = HERD_DEFAULTS[method]
-        base.setdefault("herd_size", m_default)
-        base.setdefault("worst_k", k_default)
-        if method != "ppo":
-            base.setdefault("alpha", ALPHA_TRAIN)
-        if method in REFORMA_METHODS:
-            ppo.setdefault("latent_dim", LATENT_DIM)
-            if preset_adapt_steps is not None:
-                base.setdefault("adapt_steps", preset_adapt_steps)
+    spec = methods.get(base.get("method", "ppo"))
+    base.setdefault("herd_size", spec.herd_size)
+    base.setdefault("worst_k", spec.worst_k)
+    if spec.herd_size:
+        base.setdefault("alpha", ALPHA_TRAIN)
+    if spec.encoder is not None:
+        base.setdefault("latent_dim", spec.latent_dim)
+    if spec.adaptation is not None and preset_adapt_steps is not None:  # a preset's phase-2 budget
+        base.setdefault("adapt_steps", preset_adapt_steps)
     base["worst_k"] = parse_worst_k(base.get("worst_k", 0), int(base.get("herd_size", 0)))
     k, mb = base["worst_k"], int(ppo.get("num_minibatches", PPOConfig().num_minibatches))
     step = max(k, 1) * int(env_shards)

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import checkpoint, tasks
+from reforma_jax import checkpoint, rundir, tasks
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
 from reforma_jax.policy import Policy, act_fn, load_policy
 from reforma_jax.rl import attack, ppo, rollout
@@ -78,27 +78,10 @@ def learned_conditions(alpha_train: float = ALPHA_TRAIN, literal: bool = True) -
     return out + ([(f"learned@{a:g}", a) for a in PAPER_ALPHAS] if literal else [])
 
 
-def policy_dirs(run_dir: Path) -> list[Path]:
-    """The exported policies of a run (one per seed)."""
-    if not run_dir.is_dir():
-        raise checkpoint.CheckpointError(f"{run_dir} does not exist")
-    if not (run_dir / "config.json").is_file():
-        raise checkpoint.CheckpointError(f"{run_dir} is not a run directory (no config.json)")
-    dirs = sorted(run_dir.glob("policy_seed*"), key=lambda p: int(p.name.removeprefix("policy_seed")))
-    if not dirs:
-        raise checkpoint.CheckpointError(f"{run_dir} holds no exported policy (policy_seed*/): has training finished?")
-    return dirs
-
-
 def load_run(run_dir: str | Path) -> tuple[TrainConfig, Policy]:
     """A run's config and its policies stacked over seeds."""
-    run_dir = Path(run_dir)
-    dirs = policy_dirs(run_dir)
-    try:
-        cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-    except (ValueError, TypeError, KeyError, json.JSONDecodeError) as e:
-        raise checkpoint.CheckpointError(f"{run_dir / 'config.json'} is not a valid run config: {e}") from None
-    return cfg, stack([load_policy(d)[0] for d in dirs])
+    rd, cfg = rundir.open_run(run_dir)
+    return cfg, stack([load_policy(f)[0] for f in rd.require_policies()])
 
 
 @functools.lru_cache(maxsize=16)

@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from reforma_jax import checkpoint, tasks
+from reforma_jax import checkpoint, rundir, tasks
 from reforma_jax import policy as pol
 from reforma_jax.config import TrainConfig
 from reforma_jax.rl import attack, networks, ppo, rma, rollout
@@ -51,15 +50,14 @@ def load_phase2(run_dir: str | Path) -> tuple[TrainConfig, Any]:
     frozen herd attackers. CheckpointError if the run has no phase-2 checkpoint."""
     from reforma_jax import train
 
-    run_dir = Path(run_dir)
-    cfg = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-    if not cfg.is_reforma:
+    rd, cfg = rundir.open_run(run_dir)
+    if not cfg.has_adaptation:
         raise checkpoint.CheckpointError(f"{run_dir} is a {cfg.method} run, not REFORMA (no ρ, no μ)")
     k = train.seed_keys_for(cfg)
     # the (memoized) programs are built outside eval_shape, so their envs hold concrete constants
     phase1, phase2 = train.make_train(cfg), train.make_adapt(cfg)
     template = jax.eval_shape(lambda: phase2.init_seeds(phase1.init_seeds(k), k))
-    carry, _, _ = checkpoint.restore(run_dir / "checkpoints_phase2", template)
+    carry, _, _ = checkpoint.restore(rd.phase("phase2").checkpoints, template)
     return cfg, carry
 
 
@@ -89,7 +87,7 @@ def trace(env: tasks.Env, policy: pol.Policy, adversary: ACParams, keys: jax.Arr
         out = {"z_hat": rma.adapted_latent(policy.params, policy.rho, w, policy.variant), "alpha": s.alpha,
                "alive": alive}
         if prot is not None:
-            out["z"] = rma.factor_latent(prot, s.obs, rma.side_input(s.priv, s.prev_state, s.last_ap))
+            out["z"] = networks.latent(prot, s.obs, s.priv, networks.side_input(prot, s.prev_state, s.last_ap))
         a_adv = networks.deterministic_action(adversary, s.obs[:, :tasks.STATE_DIM])
         s2 = step(s, pol.act(policy, s.obs, w), a_adv, alpha)
         out["reward"] = jnp.where(alive, s2.reward, 0.0)

@@ -3,24 +3,27 @@
 A memoryless policy (PPO, RARL, ROLAH) is the actor plus its obs normalizer: a = π(s_t, ā_{t−1}). A REFORMA
 policy adds the adaptation module ρ: a = π(s_t, ā_{t−1}, ρ(history)) (paper Fig. 1, deployment). `act` takes
 only the observation and the history window — never e_t, the critic or the factor encoder μ — so a deployed
-policy cannot use privileged information. Exports are small and self-describing (`policy_meta.json`).
+policy cannot use privileged information. An export is one small, self-describing file per seed (flax msgpack:
+the arrays and a JSON meta with the config they need).
 """
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
-from flax import struct
+import numpy as np
+from flax import serialization, struct
 
 from reforma_jax import checkpoint
 from reforma_jax.rl import networks, rma, rollout
 from reforma_jax.rl.networks import ACParams, NetworkConfig, Params
 
-META = "policy_meta.json"
+FORMAT = "reforma_jax.policy/1"  # the export format's name and version
 
 
 @struct.dataclass
@@ -54,9 +57,9 @@ def act_fn(policy: Policy) -> rollout.Act:
 
 
 def export_policy(path: str | Path, policy: Policy, meta: dict[str, Any]) -> Path:
-    """Write the deployable part of `policy` (actor, normalizer, ρ; not the critic or μ) to `path`."""
+    """Write the deployable part of `policy` (actor, normalizer, ρ; not the critic or μ) and `meta` to one file
+    (flax msgpack), atomically."""
     path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
     params = policy.params
     cfg = params.cfg
     obs_dim = params.obs_norm.mean.shape[-1]
@@ -68,34 +71,43 @@ def export_policy(path: str | Path, policy: Policy, meta: dict[str, Any]) -> Pat
     tree = {"actor": params.actor, "obs_norm": params.obs_norm}
     if policy.rho is not None:
         tree["rho"] = policy.rho
-    checkpoint.save_pytree(path / "params", tree, meta, overwrite=True)
-    tmp = path / (META + ".tmp")
-    tmp.write_text(json.dumps(meta, indent=2))
-    tmp.replace(path / META)
+    state = jax.tree.map(np.asarray, serialization.to_state_dict(jax.device_get(tree)))
+    data = serialization.msgpack_serialize({"format": FORMAT, "meta": json.dumps(meta), "params": state})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
     return path
 
 
 def load_policy(path: str | Path) -> tuple[Policy, dict[str, Any]]:
-    """Load an exported policy → (`Policy`, meta)."""
+    """Load an exported policy file → (`Policy`, meta)."""
     path = Path(path)
-    if not (path / META).is_file():
-        raise checkpoint.CheckpointError(f"{path} is not an exported policy (no {META})")
+    if not path.is_file():
+        raise checkpoint.CheckpointError(f"{path} is not an exported policy (no such file)")
     try:
-        meta = json.loads((path / META).read_text())
+        payload = serialization.msgpack_restore(path.read_bytes())
+        if payload.get("format") != FORMAT:
+            raise ValueError(f"format {payload.get('format')!r}, expected {FORMAT!r}")
+        meta = json.loads(payload["meta"])
         net = meta["network"]
         cfg = NetworkConfig(actor_hidden=tuple(net["actor_hidden"]), init_log_std=net["init_log_std"],
                             obs_clip=net["obs_clip"], obs_std_min=net["obs_std_min"],
                             latent_dim=int(net.get("latent_dim", 0)))
         obs_dim, act_dim = int(meta["obs_dim"]), int(meta["act_dim"])
-        variant, history_len = str(meta.get("variant", "")), int(meta.get("history_len", 0))
+        variant, history_len = str(meta.get("variant") or ""), int(meta.get("history_len", 0))
         if variant and variant not in rma.VARIANTS:
             raise ValueError(f"unknown variant {variant!r}")
-    except (ValueError, KeyError, TypeError) as e:
-        raise checkpoint.CheckpointError(f"{path / META} is corrupt: {e}") from None
-    template = networks.init_params(jax.random.PRNGKey(0), obs_dim, 0, act_dim, cfg)
-    tree = {"actor": template.actor, "obs_norm": template.obs_norm}
-    if variant:
-        tree["rho"] = rma.init_adapt(jax.random.PRNGKey(0), history_len, cfg.latent_dim, variant, 1e-3).rho
-    tree, _ = checkpoint.load_pytree(path / "params", tree)
+        template = networks.init_params(jax.random.PRNGKey(0), obs_dim, 0, act_dim, cfg)
+        tree = {"actor": template.actor, "obs_norm": template.obs_norm}
+        if variant:
+            tree["rho"] = rma.init_adapt(jax.random.PRNGKey(0), history_len, cfg.latent_dim, variant, 1e-3).rho
+        restored = serialization.from_state_dict(tree, payload["params"])
+        for want, got in zip(jax.tree.leaves(tree), jax.tree.leaves(restored), strict=True):
+            if np.shape(want) != np.shape(got):
+                raise ValueError(f"an array of shape {np.shape(got)} where the config gives {np.shape(want)}")
+        tree = jax.tree.map(jnp.asarray, restored)
+    except Exception as e:  # msgpack, JSON, a missing key or a shape that does not fit: all mean a bad file
+        raise checkpoint.CheckpointError(f"{path} is not a valid exported policy: {type(e).__name__}: {e}") from None
     params = template.replace(actor=tree["actor"], obs_norm=tree["obs_norm"])
     return Policy(params=params, rho=tree.get("rho"), variant=variant, history_len=history_len), meta

@@ -29,7 +29,6 @@ import contextlib
 import dataclasses
 import functools
 import importlib
-import json
 import os
 import subprocess
 import sys
@@ -42,9 +41,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import checkpoint, tasks
+from reforma_jax import checkpoint, rundir, tasks
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
-from reforma_jax.evaluate import AttackBudget, policy_dirs
+from reforma_jax.evaluate import AttackBudget
 from reforma_jax.policy import Policy, act_fn, load_policy
 from reforma_jax.rl import attack, networks, ppo
 from reforma_jax.sim import quadrotor as Q
@@ -415,21 +414,11 @@ def write_video(frames: np.ndarray, out: str | Path, fps: float) -> Path:
 # --- CLI -------------------------------------------------------------------------------------------------------
 def load_for_render(run_dir: str | Path, policy_seed: int = 0) -> tuple[TrainConfig, Policy]:
     """The run's config and the exported policy of seed `policy_seed`."""
-    run_dir = Path(run_dir)
-    dirs = policy_dirs(run_dir)
-    names = [d.name for d in dirs]
-    want = f"policy_seed{policy_seed}"
-    if want not in names:
-        raise checkpoint.CheckpointError(f"{run_dir} has no {want}/ (has {', '.join(names)})")
-    return _run_config(run_dir), load_policy(run_dir / want)[0]
-
-
-def _run_config(run_dir: Path) -> TrainConfig:
-    """As `evaluate.load_run` reads it."""
-    try:
-        return TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-    except (ValueError, TypeError, KeyError, json.JSONDecodeError) as e:
-        raise checkpoint.CheckpointError(f"{run_dir / 'config.json'} is not a valid run config: {e}") from None
+    rd, cfg = rundir.open_run(run_dir)
+    have, want = rd.require_policies(), rd.policy(policy_seed)
+    if want not in have:
+        raise checkpoint.CheckpointError(f"{rd.path} has no {want.name} (has {', '.join(p.name for p in have)})")
+    return cfg, load_policy(want)[0]
 
 
 def flight_task(cfg: TrainConfig, task: str | None = None) -> tasks.TaskConfig:

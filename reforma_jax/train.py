@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import math
 import sys
 import time
@@ -32,10 +31,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import checkpoint, runlog, tasks
+from reforma_jax import callbacks as cb
+from reforma_jax import checkpoint, methods, prng, rundir, runlog, tasks
 from reforma_jax import policy as pol
 from reforma_jax import sharding as shd
-from reforma_jax.config import DEFAULT_METHOD, METHODS, PRESETS, TrainConfig, auto_preset, build_config, parse_value
+from reforma_jax.config import PRESETS, TrainConfig, auto_preset, build_config, parse_value
 from reforma_jax.rl import herd, networks, ppo, rma, rollout
 from reforma_jax.runlog import versions
 from reforma_jax.sim.params import PRIV_DIM
@@ -94,15 +94,15 @@ def _make_train(cfg: TrainConfig, mesh: Any) -> Trainer:
     shd.check(cfg, (int(mesh.shape[shd.SEEDS]), shd.env_shards(mesh)))
     env = tasks.Env(cfg.task_config())
     k = cfg.worst_k
-    adv_cfg = cfg.ppo.replace(latent_dim=0)  # adversaries see s_t only: no latent
-    prot_priv = rma.SIDE_DIM if cfg.is_reforma else PRIV_DIM  # REFORMA's μ also needs (s_{t−1}, a^p_{t−1})
+    adv_cfg = cfg.ppo  # adversaries see s_t only: no encoder
+    encoder = None if cfg.spec.encoder is None else cfg.spec.encoder(cfg)  # the method's latent z_t, if any
 
     reset_batch = jax.jit(jax.vmap(env.reset))
 
     def init(key: jax.Array) -> TrainCarry:
         """One seed's fresh carry (networks are initialized one by one, not vmapped: see herd.init_herd)."""
         k_net, k_env, k_herd, key = jax.random.split(key, 4)
-        learner = ppo.init_train_state_jit(k_net, tasks.OBS_DIM, prot_priv, tasks.ACT_DIM, cfg.ppo)
+        learner = ppo.init_train_state_jit(k_net, tasks.OBS_DIM, PRIV_DIM, tasks.ACT_DIM, cfg.ppo, encoder)
         env_state = reset_batch(jax.random.split(k_env, cfg.num_envs))
         carry = TrainCarry(learner=learner, env_state=env_state, key=key, iteration=jnp.int32(0))
         if cfg.has_herd:
@@ -179,7 +179,8 @@ class AdaptCarry:
 
 
 def deployment_policy(cfg: TrainConfig, carry: AdaptCarry) -> pol.Policy:
-    return pol.Policy(params=carry.protagonist, rho=carry.adapt.rho, variant=cfg.method, history_len=cfg.history_len)
+    return pol.Policy(params=carry.protagonist, rho=carry.adapt.rho, variant=cfg.spec.adaptation,
+                      history_len=cfg.history_len)
 
 
 def make_adapt(cfg: TrainConfig, mesh: Any = None) -> Trainer:
@@ -189,16 +190,16 @@ def make_adapt(cfg: TrainConfig, mesh: Any = None) -> Trainer:
 
 @functools.lru_cache(maxsize=8)
 def _make_adapt(cfg: TrainConfig, mesh: Any) -> Trainer:
-    if not cfg.is_reforma:
-        raise ValueError(f"phase 2 (the adaptation module) is REFORMA's; method is {cfg.method}")
+    if not cfg.has_adaptation:
+        raise ValueError(f"method {cfg.method} has no phase 2 (adaptation module)")
     env = tasks.Env(cfg.task_config(history=True))
     reset_batch = jax.jit(jax.vmap(env.reset))
     step_batch = jax.vmap(env.step)
-    variant, lr = cfg.method, cfg.adapt_lr
+    variant, lr = cfg.spec.adaptation, cfg.adapt_lr
 
     def init(phase1: TrainCarry, key: jax.Array) -> AdaptCarry:
         k_rho, k_env, key = jax.random.split(key, 3)
-        adapt = rma.init_adapt(k_rho, cfg.history_len, cfg.ppo.latent_dim, variant, lr)
+        adapt = rma.init_adapt(k_rho, cfg.history_len, cfg.latent_dim, variant, lr)
         env_state = reset_batch(jax.random.split(k_env, cfg.num_envs))
         attackers = herd.gather(phase1.herd, phase1.worst).params
         return AdaptCarry(protagonist=phase1.learner.params, attackers=attackers, adapt=adapt, env_state=env_state,
@@ -211,7 +212,7 @@ def _make_adapt(cfg: TrainConfig, mesh: Any) -> Trainer:
         """One env step: ρ takes an Adam step on MSE(ẑ_t, z_t) and the policy acts with its ẑ_t (DAgger)."""
         s, prot = c.env_state, c.protagonist
         w = jax.vmap(history.window)(s.history, s.t)
-        z = rma.factor_latent(prot, s.obs, rma.side_input(s.priv, s.prev_state, s.last_ap))
+        z = networks.latent(prot, s.obs, s.priv, networks.side_input(prot, s.prev_state, s.last_ap))
         adapt, loss, z_hat = rma.adapt_step(c.adapt, prot, w, z, variant, lr)
         action = networks.deterministic_action(prot, s.obs, z_hat)
         a_adv, _, _ = rollout.adversary_act(c.attackers, s.obs[:, :tasks.STATE_DIM], key)
@@ -264,92 +265,82 @@ def _compiled(program: Trainer, carry: Any) -> tuple[Any, Any, float]:
         evaluate = jax.jit(jax.vmap(program.evaluate, in_axes=(0, None), spmd_axis_name=shd.SEEDS))
         program.compiled[key] = (compiled, evaluate)
     return (*program.compiled[key], time.perf_counter() - t0)
-@dataclass
-class _Phase:
-    """One training phase as the host loop sees it."""
+def _rows(cfg: TrainConfig, log: cb.PhaseLog, chunk: int, m: dict[str, np.ndarray]) -> list[dict]:
+    """The metrics rows of chunk `chunk` (0-based): one per iteration, means over seeds plus per-seed returns (and,
+    with a herd, every adversary's score and the worst k at each scoring)."""
+    rows = []
+    herd_rows = log.name == "phase1" and cfg.has_herd
+    for i in range(cfg.iters_per_chunk):
+        it = chunk * cfg.iters_per_chunk + i + 1
+        row = {"iteration": it, "env_steps": it * cfg.steps_per_iter,
+               "wall_s": round(time.perf_counter() - log.t_start, 3)}
+        row.update({k: _mean(v[:, i]) for k, v in m.items() if v.ndim == 2})
+        row["return_per_seed"] = [float(x) for x in m["return"][:, i]]
+        if herd_rows and it % cfg.score_every == 0:
+            row["adv_scores"] = np.asarray(m["adv_scores"][:, i]).round(4).tolist()
+            row["worst"] = np.asarray(m["worst"][:, i]).tolist()
+        rows.append(row)
+    return rows
 
-    name: str  # "phase1" / "phase2"
-    program: Trainer
-    num_chunks: int
-    ckpt_dir: Path
-    metrics_path: Path
-    evals_path: Path
+
+def _callbacks(cfg: TrainConfig, name: str, evaluate: Any, opts: dict[str, Any]) -> list[cb.Callback]:
+    """A phase's callbacks, in the order they run after each chunk."""
+    label = {"phase1": "phase 1 env steps/seed" if cfg.has_adaptation else "env steps/seed",
+             "phase2": "phase 2 env steps/seed"}[name]
+    title = f"{cfg.task} / {cfg.method} / {cfg.controller}, {cfg.seeds} seed(s)" + (
+        ", phase 2 (ρ; policy acts with ẑ)" if name == "phase2" else "")
+    out: list[cb.Callback] = [cb.MetricsFile()]
+    if opts["writer"] is not None:
+        out.append(cb.TensorBoard(opts["writer"]))
+    out += [cb.Evaluation(evaluate, cfg.eval_every), cb.Checkpoints(cfg.checkpoint_every, cfg.to_dict()),
+            cb.Progress(opts["progress"], label, cfg.seeds), cb.Curve(title)]
+    if opts["progress_fn"] is not None:
+        out.append(cb.ProgressFn(opts["progress_fn"]))
+    return out
 
 
-def _drive(cfg: TrainConfig, ph: _Phase, carry: Any, run_dir: Path, *, progress_bar: bool, writer: Any,
-           max_chunks: int | None, t_start: float, eval_keys: jax.Array, label: str) -> tuple[Any, dict[str, Any]]:
-    """Run the chunks of one phase from the carry's iteration to the end (or an interrupt): log every iteration to
-    `metrics_path`, evaluate every `eval_every` chunks, checkpoint periodically, at the end and on Ctrl-C."""
-    compiled, eval_all, compile_s = _compiled(ph.program, carry)
+def _drive(cfg: TrainConfig, name: str, program: Trainer, carry: Any, files: Any, num_chunks: int, *,
+           max_chunks: int | None, eval_keys: jax.Array, t_start: float, opts: dict[str, Any]
+           ) -> tuple[Any, dict[str, Any]]:
+    """Run one phase's chunks from the carry's iteration to the end, or to a Ctrl-C (or `max_chunks`, for tests);
+    the callbacks log, evaluate, checkpoint and plot."""
+    compiled, eval_all, compile_s = _compiled(program, carry)
     done_iters = int(np.asarray(carry.iteration)[0])
-    start_chunk = done_iters // cfg.iters_per_chunk
-    rows = runlog.read_jsonl(ph.metrics_path)
-    rows = [r for r in rows if r.get("iteration", 0) <= done_iters]  # drop rows past the checkpoint
-    ph.metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    evals = json.loads(ph.evals_path.read_text()) if ph.evals_path.exists() else []
-    steps_per_chunk = cfg.steps_per_iter * cfg.iters_per_chunk
-    evals = [e for e in evals if e["env_steps"] <= start_chunk * steps_per_chunk]  # kept across a resume
-
-    bar = runlog.progress(progress_bar, ph.num_chunks * steps_per_chunk, start_chunk * steps_per_chunk, label)
-    interrupted, train_s, last_chunk = False, 0.0, start_chunk
-    herd_rows = ph.name == "phase1" and cfg.has_herd
-    with runlog.Interrupt() as intr, ph.metrics_path.open("a") as log:
-        for c in range(start_chunk, ph.num_chunks):
+    log = cb.PhaseLog(name=name, files=files, start_chunk=done_iters // cfg.iters_per_chunk, num_chunks=num_chunks,
+                      iters_per_chunk=cfg.iters_per_chunk, steps_per_iter=cfg.steps_per_iter, t_start=t_start,
+                      compile_s=compile_s)
+    log.chunks_done = log.start_chunk
+    callbacks = _callbacks(cfg, name, lambda c: eval_all(c, eval_keys), opts)
+    for f in callbacks:
+        f.begin(log)
+    interrupted = False
+    with runlog.Interrupt() as intr:
+        for c in range(log.start_chunk, num_chunks):
             t0 = time.perf_counter()
             carry, m = compiled(carry)
             m = jax.device_get(m)  # the one host round-trip of a chunk
             dt = time.perf_counter() - t0
-            train_s += dt
-            last_chunk = c + 1
-            for i in range(cfg.iters_per_chunk):
-                it = c * cfg.iters_per_chunk + i + 1
-                row = {"iteration": it, "env_steps": it * cfg.steps_per_iter,
-                       "wall_s": round(time.perf_counter() - t_start, 3)}
-                row.update({k: _mean(v[:, i]) for k, v in m.items() if v.ndim == 2})
-                row["return_per_seed"] = [float(x) for x in m["return"][:, i]]
-                if herd_rows and it % cfg.score_every == 0:  # per seed: every adversary's score, the worst k
-                    row["adv_scores"] = np.asarray(m["adv_scores"][:, i]).round(4).tolist()
-                    row["worst"] = np.asarray(m["worst"][:, i]).tolist()
-                log.write(json.dumps(row) + "\n")
-                rows.append(row)
-                if writer is not None:
-                    for k, v in row.items():
-                        if isinstance(v, float):
-                            writer.add_scalar(f"{ph.name}/{k}", v, row["env_steps"])
-            log.flush()
-            post = {"return": f"{rows[-1]['return']:.3f}", "SPS": f"{steps_per_chunk * cfg.seeds / dt:.3g}"}
-            if "mse" in rows[-1]:
-                post["mse"] = f"{rows[-1]['mse']:.4f}"
-            if cfg.eval_every and (c + 1) % cfg.eval_every == 0 and c + 1 < ph.num_chunks:
-                ev = np.asarray(eval_all(carry, eval_keys))
-                evals.append({"env_steps": (c + 1) * steps_per_chunk, "wall_s": time.perf_counter() - t_start,
-                              "train_s": train_s + compile_s, "return_per_seed": ev.mean(1).tolist()})
-                post["eval"] = f"{ev.mean():.3f}"
-            bar.update(steps_per_chunk)
-            bar.set_postfix(post)
-            # max_chunks (tests) interrupts a phase only before its end; a Ctrl-C always stops (also before phase 2)
-            stop = intr.requested or (max_chunks is not None and c + 1 - start_chunk >= max_chunks
-                                      and c + 1 < ph.num_chunks)
-            if stop or (c + 1) % cfg.checkpoint_every == 0 or c + 1 == ph.num_chunks:
-                checkpoint.save(ph.ckpt_dir, (c + 1) * cfg.iters_per_chunk, carry, cfg.to_dict())
+            log.train_s += dt
+            log.chunks_done = c + 1
+            rows = _rows(cfg, log, c, m)
+            log.rows += rows
+            # max_chunks interrupts a phase only before its end; a Ctrl-C always stops (also before phase 2)
+            stop = intr.requested or (max_chunks is not None and c + 1 - log.start_chunk >= max_chunks
+                                      and c + 1 < num_chunks)
+            chunk = cb.Chunk(index=c + 1, carry=carry, metrics=m, rows=rows, seconds=dt, stop=stop)
+            for f in callbacks:
+                f.chunk(log, chunk)
             if stop:
                 interrupted = True
                 break
-    bar.close()
-    ev = np.asarray(eval_all(carry, eval_keys)).mean(axis=1)  # [seeds]
-    if not evals or evals[-1]["env_steps"] != last_chunk * steps_per_chunk:
-        evals.append({"env_steps": last_chunk * steps_per_chunk, "wall_s": time.perf_counter() - t_start,
-                      "train_s": train_s + compile_s, "return_per_seed": ev.tolist()})
-    ph.evals_path.write_text(json.dumps(evals, indent=2))
-    curve = run_dir / ("learning_curve.png" if ph.name == "phase1" else "learning_curve_phase2.png")
-    title = f"{cfg.task} / {cfg.method} / {cfg.controller}, {cfg.seeds} seed(s)" + (
-        ", phase 2 (ρ; policy acts with ẑ)" if ph.name == "phase2" else "")
-    runlog.plot(curve, rows, evals, title)
-    stats = {"env_steps_per_seed": last_chunk * steps_per_chunk, "compile_s": compile_s, "train_s": train_s,
-             "env_steps_per_s": (last_chunk - start_chunk) * steps_per_chunk * cfg.seeds / max(train_s, 1e-9),
-             "interrupted": interrupted, "resumed_from_iteration": done_iters, "return_per_seed": ev.tolist()}
-    if ph.name == "phase2":
-        stats["mse_last"] = rows[-1]["mse"] if rows else float("nan")
+    for f in callbacks:
+        f.end(log, carry)
+    stats = {"env_steps_per_seed": log.chunks_done * log.steps_per_chunk, "compile_s": compile_s,
+             "train_s": log.train_s, "interrupted": interrupted, "resumed_from_iteration": done_iters,
+             "env_steps_per_s": (log.chunks_done - log.start_chunk) * log.steps_per_chunk * cfg.seeds
+             / max(log.train_s, 1e-9), "return_per_seed": log.final_return.tolist()}
+    if name == "phase2":
+        stats["mse_last"] = log.rows[-1]["mse"] if log.rows else float("nan")
     return carry, stats
 
 
@@ -360,72 +351,75 @@ def _restore(ckpt_dir: Path, template: Any, cfg: TrainConfig) -> Any:
     return carry
 
 
+def eval_keys_for(cfg: TrainConfig) -> jax.Array:
+    """The run's deterministic evaluation episodes (the same for every seed and phase)."""
+    return jax.random.split(prng.stream(jax.random.PRNGKey(cfg.seed), "train/eval-episodes"), cfg.eval_episodes)
+
+
 def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True,
-        tensorboard: bool = False, max_chunks: int | None = None, devices: int | None = None) -> dict[str, Any]:
-    """Train (or continue) the run in `run_dir`; returns the summary. REFORMA runs phase 1, then phase 2; a resume
-    continues whichever phase was running. `max_chunks` stops early (for tests: an interrupted run),
-    checkpointing as a Ctrl-C would. `devices`: how many local devices share the work (default all; the result
-    does not depend on it beyond float summation order, and a run may resume on another count)."""
-    run_dir = Path(run_dir)
+        tensorboard: bool = False, max_chunks: int | None = None, devices: int | None = None,
+        progress_fn: Any = None) -> dict[str, Any]:
+    """Train (or continue) the run in `run_dir` through its method's phases; returns the summary. A resume continues
+    whichever phase was running. `max_chunks` stops early (for tests: an interrupted run), checkpointing as a Ctrl-C
+    would. `devices`: how many local devices share the work (default all; the result does not depend on it beyond
+    float summation order, and a run may resume on another count). `progress_fn(phase, row)`: called with the last
+    metrics row of every chunk."""
+    rd = rundir.RunDir(run_dir)
     mesh = shd.make_mesh(cfg, devices)  # validates the count and the divisibility rules before anything is written
     t_start = time.perf_counter()
     seed_keys = seed_keys_for(cfg)
-    eval_keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
-    ckpt1, ckpt2 = run_dir / "checkpoints", run_dir / "checkpoints_phase2"
+    p1, p2 = rd.phase("phase1"), rd.phase("phase2")
     if resume:
-        if checkpoint.latest_step(ckpt1) is None:
-            raise checkpoint.CheckpointError(f"--resume: {ckpt1} holds no checkpoint")
+        if checkpoint.latest_step(p1.checkpoints) is None:
+            raise checkpoint.CheckpointError(f"--resume: {p1.checkpoints} holds no checkpoint")
     else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if checkpoint.latest_step(ckpt1) is not None:
-            raise checkpoint.CheckpointError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
-    (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
-    (run_dir / "versions.json").write_text(json.dumps(versions(), indent=2))
-    writer = runlog.tb_writer(run_dir) if tensorboard else None
-    kw = dict(progress_bar=progress, writer=writer, max_chunks=max_chunks, t_start=t_start, eval_keys=eval_keys)
+        rd.path.mkdir(parents=True, exist_ok=True)
+        if checkpoint.latest_step(p1.checkpoints) is not None:
+            raise checkpoint.CheckpointError(f"{rd.path} already holds a run; use --resume {rd.path} or another --out")
+    runlog.write_json(rd.config, cfg.to_dict())
+    runlog.write_json(rd.versions, versions())
+    writer = runlog.tb_writer(rd.path) if tensorboard else None
+    kw = dict(max_chunks=max_chunks, eval_keys=eval_keys_for(cfg), t_start=t_start,
+              opts={"writer": writer, "progress": progress, "progress_fn": progress_fn})
 
     trainer = make_train(cfg, mesh)
     carry = shd.place(mesh, trainer.init_seeds(seed_keys))
-    in_phase2 = cfg.is_reforma and checkpoint.latest_step(ckpt2) is not None
+    in_phase2 = cfg.has_adaptation and checkpoint.latest_step(p2.checkpoints) is not None
     summary: dict[str, Any] = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller,
                                "seeds": cfg.seeds, "eval_episodes": cfg.eval_episodes, "mesh": shd.describe(mesh)}
     if resume:  # restored onto the template's shardings: a checkpoint of any device count resumes on this mesh
-        carry = shd.place(mesh, _restore(ckpt1, carry, cfg))
-    p1 = _Phase("phase1", trainer, cfg.num_chunks, ckpt1, run_dir / "metrics.jsonl", run_dir / "evals.json")
+        carry = shd.place(mesh, _restore(p1.checkpoints, carry, cfg))
     if not in_phase2:
-        carry, s1 = _drive(cfg, p1, carry, run_dir, label="phase 1 env steps/seed" if cfg.is_reforma
-                           else "env steps/seed", **kw)
-        summary["phase1"] = s1
+        carry, summary["phase1"] = _drive(cfg, "phase1", trainer, carry, p1, cfg.num_chunks, **kw)
     interrupted = not in_phase2 and summary["phase1"]["interrupted"]
-    if cfg.is_reforma and not interrupted:
+    if cfg.has_adaptation and not interrupted:
         adapter = make_adapt(cfg, mesh)
         carry2 = shd.place(mesh, adapter.init_seeds(carry, jax.vmap(jax.random.fold_in, in_axes=(0, None))(
             seed_keys, 2)))
         if in_phase2:
-            carry2 = shd.place(mesh, _restore(ckpt2, carry2, cfg))
-        p2 = _Phase("phase2", adapter, cfg.adapt_iters // cfg.iters_per_chunk, ckpt2,
-                    run_dir / "metrics_phase2.jsonl", run_dir / "evals_phase2.json")
-        carry2, s2 = _drive(cfg, p2, carry2, run_dir, label="phase 2 env steps/seed", **kw)
-        summary["phase2"] = s2
-        interrupted = s2["interrupted"]
+            carry2 = shd.place(mesh, _restore(p2.checkpoints, carry2, cfg))
+        carry2, summary["phase2"] = _drive(cfg, "phase2", adapter, carry2, p2, cfg.adapt_iters // cfg.iters_per_chunk,
+                                           **kw)
+        interrupted = summary["phase2"]["interrupted"]
         policies = deployment_policy(cfg, carry2)
     else:
         policies = pol.Policy(params=carry.learner.params)
     if writer is not None:
         writer.close()
     final = summary["phase2" if "phase2" in summary else "phase1"]
-    if not (cfg.is_reforma and "phase2" not in summary):  # a REFORMA policy deploys only after phase 2
+    deployed = "phase2" in summary or not cfg.has_adaptation  # a policy with ρ deploys only after phase 2
+    if deployed:
         meta = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller, "config": cfg.to_dict()}
         for i in range(cfg.seeds):
-            pol.export_policy(run_dir / f"policy_seed{i}", index(policies, i), {**meta, "seed_index": i})
+            pol.export_policy(rd.policy(i), index(policies, i), {**meta, "seed_index": i})
     per_seed = np.asarray(final["return_per_seed"])
     first_phase = "phase1" if "phase1" in summary else "phase2"
     summary.update({
         "normalized_return_mean": float(per_seed.mean()), "normalized_return_std": float(per_seed.std()),
-        "normalized_return_per_seed": per_seed.tolist(), "deployed": "phase2" in summary or not cfg.is_reforma,
+        "normalized_return_per_seed": per_seed.tolist(), "deployed": deployed,
         # phase 1's protagonist steps (from its last checkpoint when an earlier process finished phase 1)
         "env_steps_per_seed": summary["phase1"]["env_steps_per_seed"] if "phase1" in summary
-        else checkpoint.latest_step(ckpt1) * cfg.steps_per_iter,
+        else checkpoint.latest_step(p1.checkpoints) * cfg.steps_per_iter,
         "adapt_env_steps_per_seed": summary["phase2"]["env_steps_per_seed"] if "phase2" in summary else 0,
         "wall_s": time.perf_counter() - t_start,
         "compile_s": sum(summary[p]["compile_s"] for p in ("phase1", "phase2") if p in summary),
@@ -437,7 +431,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     done = sum(summary[p]["env_steps_per_seed"] - summary[p]["resumed_from_iteration"] * cfg.steps_per_iter
                for p in ("phase1", "phase2") if p in summary)
     summary["env_steps_per_s"] = done * cfg.seeds / max(summary["train_s"], 1e-9)
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    runlog.write_json(rd.summary, summary)
     return summary
 
 
@@ -446,7 +440,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m reforma_jax.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("task", help=f"one of: {', '.join(tasks.TASKS)}")
-    p.add_argument("--method", default=None, help=f"{', '.join(METHODS)} (default {DEFAULT_METHOD})")
+    p.add_argument("--method", default=None, help=f"{', '.join(methods.names())} (default {methods.DEFAULT})")
     p.add_argument("--herd-size", type=int, default=None, help="m adversaries (rarl 1, rolah/reforma 10)")
     p.add_argument("--worst-k", default=None, help="k worst adversaries that attack: an integer or e.g. 30%%")
     p.add_argument("--alpha", type=float, default=None, help="NR-MDP adversary strength α in [0, 1]")
@@ -493,10 +487,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.resume:
             run_dir = Path(args.resume)
-            cfg_path = run_dir / "config.json"
-            if not cfg_path.is_file():
-                parser.error(f"--resume: {run_dir} is not a run directory (no config.json)")
-            saved = json.loads(cfg_path.read_text())
+            try:
+                saved = rundir.RunDir(run_dir).read_config().to_dict()
+            except rundir.NotARunDirectory as e:
+                parser.error(f"--resume: {e}")
             extra = set(overrides) - {"task", "total_steps", "adapt_steps"}
             if extra or saved["task"] != args.task:
                 parser.error(f"--resume continues the saved config; only --steps and --adapt-steps may change (got "
@@ -507,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             preset = auto_preset() if args.preset == "auto" else args.preset
             env_shards = shd.mesh_shape(int(overrides.get("seeds", 1)), shd.resolve_devices(args.devices))[1]
-            cfg = build_config(preset, {"method": DEFAULT_METHOD, **overrides}, env_shards=env_shards)
+            cfg = build_config(preset, {"method": methods.DEFAULT, **overrides}, env_shards=env_shards)
             run_dir = Path(args.out or f"runs/{cfg.task}-{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}")
     except (ValueError, TypeError) as e:
         parser.error(str(e))
@@ -517,7 +511,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     print(f"reforma_jax: {cfg.task} / {cfg.method} / {cfg.controller}: {cfg.seeds} seed(s) x {cfg.num_envs} envs, "
           f"{cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,} env steps/seed"
-          + (f" + {cfg.adapt_iters * cfg.steps_per_iter:,} in phase 2 (ρ)" if cfg.is_reforma else "") + " on "
+          + (f" + {cfg.adapt_iters * cfg.steps_per_iter:,} in phase 2 (ρ)" if cfg.has_adaptation else "") + " on "
           f"{mesh.devices.size} x {mesh.devices.flat[0].device_kind} (seed shards x env shards "
           f"{mesh.shape[shd.SEEDS]} x {mesh.shape[shd.ENVS]}) -> {run_dir}", flush=True)
     try:

@@ -12,6 +12,7 @@ from reforma_jax import evaluate, tasks
 from reforma_jax.config import build_config
 from reforma_jax.policy import Policy, export_policy
 from reforma_jax.rl import networks
+from reforma_jax.rundir import RunDir
 
 TINY_BUDGET = evaluate.AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2)
 
@@ -25,7 +26,7 @@ def _fake_run(path, method, key, task="hover", seeds=2):
     (path / "config.json").write_text(json.dumps({**d, "method": "ppo"}))
     for i in range(seeds):
         p = networks.init_params(jax.random.PRNGKey(key + i), tasks.OBS_DIM, 0, tasks.ACT_DIM, cfg.ppo.network)
-        export_policy(path / f"policy_seed{i}", Policy(p), {"task": task, "method": method})
+        export_policy(RunDir(path).policy(i), Policy(p), {"task": task, "method": method})
     return path
 
 

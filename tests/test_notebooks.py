@@ -16,6 +16,7 @@ from nbclient import NotebookClient
 from reforma_jax import checkpoint, train
 from reforma_jax.config import build_config
 from reforma_jax.policy import export_policy
+from reforma_jax.rundir import RunDir
 from reforma_jax.treeutil import index
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,7 +37,7 @@ def tiny_reforma_run(tmp_path_factory):
     carry = train.make_adapt(cfg).init_seeds(train.make_train(cfg).init_seeds(keys), keys)
     checkpoint.save(d / "checkpoints_phase2", cfg.adapt_iters, carry, cfg.to_dict())
     (d / "config.json").write_text(json.dumps(cfg.to_dict()))
-    export_policy(d / "policy_seed0", index(train.deployment_policy(cfg, carry), 0),
+    export_policy(RunDir(d).policy(0), index(train.deployment_policy(cfg, carry), 0),
                   {"task": cfg.task, "method": cfg.method, "seed_index": 0})
     return d
 

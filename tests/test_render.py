@@ -13,17 +13,18 @@ from reforma_jax import render, tasks
 from reforma_jax.config import build_config
 from reforma_jax.policy import Policy, export_policy
 from reforma_jax.rl import networks
+from reforma_jax.rundir import RunDir
 
 W, H, STEPS = 160, 120, 8
 
 
 def _run_dir(path, task="gate"):
-    """A finished run's layout (config.json, policy_seed0/) holding a tiny exported policy."""
+    """A finished run's layout (config.json, policy_seed0.msgpack) holding a tiny exported policy."""
     cfg = build_config("tiny", {"method": "ppo", "task": task, "task.episode_s": 0.5})
     path.mkdir(parents=True)
     (path / "config.json").write_text(json.dumps(cfg.to_dict()))
     p = networks.init_params(jax.random.PRNGKey(3), tasks.OBS_DIM, 0, tasks.ACT_DIM, cfg.ppo.network)
-    export_policy(path / "policy_seed0", Policy(p), {"task": task, "method": "ppo"})
+    export_policy(RunDir(path).policy(0), Policy(p), {"task": task, "method": "ppo"})
     return path
 
 
@@ -98,7 +99,7 @@ def test_clear_errors(run, tmp_path, capsys, monkeypatch):
     assert render.main([str(tmp_path / "nope")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert render.main([str(run), "--policy-seed", "3"]) == 2
-    assert "no policy_seed3/" in capsys.readouterr().err
+    assert "no policy_seed3.msgpack" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         render.main([str(run), "--disturbance", "windX"])
     assert "unknown disturbance 'windX'; valid: none, noiseX" in capsys.readouterr().err

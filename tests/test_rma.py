@@ -12,20 +12,23 @@ from reforma_jax import checkpoint, latent, runlog, tasks, train
 from reforma_jax.config import build_config
 from reforma_jax.policy import Policy, act, act_fn, load_policy
 from reforma_jax.rl import networks, ppo, rma, rollout
+from reforma_jax.rundir import RunDir
+from reforma_jax.sim.params import PRIV_DIM
 from reforma_jax.tasks import history
 
-NET = ppo.PPOConfig(actor_hidden=(16, 16), critic_hidden=(16, 16), latent_dim=8, encoder_hidden=(32, 16))
+NET = ppo.PPOConfig(actor_hidden=(16, 16), critic_hidden=(16, 16))
+ENC = rma.factor_encoder(8, (32, 16))  # μ as the PPO core's encoder
 
 
 def _prot(key=0):
-    return ppo.init_train_state(jax.random.PRNGKey(key), tasks.OBS_DIM, rma.SIDE_DIM, tasks.ACT_DIM, NET).params
+    return ppo.init_train_state(jax.random.PRNGKey(key), tasks.OBS_DIM, PRIV_DIM, tasks.ACT_DIM, NET, ENC).params
 
 
 def test_shapes():
     prot = _prot()
     assert prot.encoder is not None and prot.actor["params"]["mlp"]["Dense_0"]["kernel"].shape == (28, 16)
-    obs, side = jnp.ones((5, tasks.OBS_DIM)), jnp.ones((5, rma.SIDE_DIM))
-    z = rma.factor_latent(prot, obs, side)
+    obs, priv, side = jnp.ones((5, tasks.OBS_DIM)), jnp.ones((5, PRIV_DIM)), jnp.ones((5, rma.SIDE_DIM))
+    z = rma.factor_latent(prot, obs, priv, side)
     assert z.shape == (5, 8) and np.all(np.abs(np.asarray(z)) < 1)
     a, raw, lp = networks.sample_action(prot, obs, jax.random.PRNGKey(1), z)
     assert a.shape == (5, 4) and lp.shape == (5,)
@@ -43,14 +46,15 @@ def test_shapes():
 def test_factor_encoder_is_trained_through_the_policy_loss():
     """Phase 1 is end to end: one PPO update on a REFORMA rollout moves μ's weights (eq. 4)."""
     cfg = NET.replace(num_minibatches=2, num_epochs=1)
-    ts = ppo.init_train_state(jax.random.PRNGKey(0), tasks.OBS_DIM, rma.SIDE_DIM, tasks.ACT_DIM, cfg)
+    ts = ppo.init_train_state(jax.random.PRNGKey(0), tasks.OBS_DIM, PRIV_DIM, tasks.ACT_DIM, cfg, ENC)
     k = jax.random.split(jax.random.PRNGKey(1), 4)
     T, B = 4, 8
     obs = jax.random.normal(k[0], (T, B, tasks.OBS_DIM))
-    side = jax.random.normal(k[1], (T, B, rma.SIDE_DIM))
-    z = rma.factor_latent(ts.params, obs, side)
+    priv_side = jax.random.normal(k[1], (T, B, PRIV_DIM + rma.SIDE_DIM))
+    priv, side = priv_side[..., :PRIV_DIM], priv_side[..., PRIV_DIM:]
+    z = rma.factor_latent(ts.params, obs, priv, side)
     _, raw, lp = networks.sample_action(ts.params, obs, k[2], z)
-    tr = ppo.Transition(obs=obs, priv=side, raw_action=raw, log_prob=lp, value=jnp.zeros((T, B)),
+    tr = ppo.Transition(obs=obs, priv=priv, side=side, raw_action=raw, log_prob=lp, value=jnp.zeros((T, B)),
                         reward=jax.random.uniform(k[3], (T, B)), next_value=jnp.zeros((T, B)),
                         terminated=jnp.zeros((T, B), bool), done=jnp.zeros((T, B), bool))
     new, _ = jax.jit(lambda s, t: ppo.update(s, t, jax.random.PRNGKey(2), cfg))(ts, tr)
@@ -202,11 +206,11 @@ def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
     full = train.run(cfg, tmp_path / "full", progress=False)
     assert full["normalized_return_per_seed"] == s["normalized_return_per_seed"]
     assert [r["mse"] for r in runlog.read_jsonl(tmp_path / "full" / "metrics_phase2.jsonl")] == mse
-    policy, meta = load_policy(d / "policy_seed0")
+    policy, meta = load_policy(RunDir(d).policy(0))
     assert meta["variant"] == "reforma" and policy.history_len == 40 and policy.rho is not None
     # the export reproduces the run's final (deployed) evaluation
     env = train.make_adapt(cfg).env
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
+    keys = train.eval_keys_for(cfg)
     ret = jax.jit(lambda k: rollout.episode_returns(env, act_fn(policy), k))(keys)
     assert float(jnp.mean(ret)) == pytest.approx(s["normalized_return_per_seed"][0], abs=1e-5)
     # the phase-2 diagnostics the tables print (latent.latent_diagnostics): one row per seed, on held-out episodes

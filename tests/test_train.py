@@ -14,6 +14,7 @@ from reforma_jax import checkpoint, runlog, train
 from reforma_jax.config import build_config, parse_value
 from reforma_jax.policy import act_fn, load_policy
 from reforma_jax.rl import rollout
+from reforma_jax.rundir import RunDir
 
 
 def _tiny(**over):
@@ -105,10 +106,10 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="num_envs"):
         train.run(_tiny(seeds=2, num_envs=32), tmp_path / "part", progress=False, resume=True)
     # the exported policy reproduces the trained policy's deterministic evaluation
-    policy, meta = load_policy(tmp_path / "full" / "policy_seed1")
+    policy, meta = load_policy(RunDir(tmp_path / "full").policy(1))
     assert meta["task"] == "hover" and meta["obs_dim"] == 20
     env = train.make_train(cfg).env
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)
+    keys = train.eval_keys_for(cfg)
     ret = jax.jit(lambda k: rollout.episode_returns(env, act_fn(policy), k))(keys)
     assert float(jnp.mean(ret)) == pytest.approx(full["normalized_return_per_seed"][1], abs=1e-5)
 
@@ -130,7 +131,7 @@ def test_tiny_hover_run_learns(tmp_path):
     over = {k: parse_value(v) for k, v in sets.items()}
     cfg = build_config("tiny", {"num_envs": 128, "total_steps": 800_000, "seeds": 2, **over})
     tr = train.make_train(cfg)
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed + 1_000_003), cfg.eval_episodes)  # the run's own episodes
+    keys = train.eval_keys_for(cfg)  # the run's own episodes
     ev = jax.jit(lambda k: jnp.mean(tr.evaluate(tr.init(k), keys)))
     untrained = np.array([float(ev(k)) for k in train.seed_keys_for(cfg)])
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(("--xla_backend_opt",

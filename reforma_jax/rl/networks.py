@@ -5,10 +5,14 @@ Everything is a pure function of an `ACParams` pytree so that a herd of learners
 
 Shapes: ``obs`` is ``[..., obs_dim]``, ``priv`` is ``[..., priv_dim]`` (``priv_dim`` may be 0), actions and
 raw (pre-tanh) samples are ``[..., act_dim]``; any number of leading batch dims is allowed.
+
+A learner may form a latent z that its actor reads besides obs (an `Encoder`, supplied by the method that needs it,
+the way brax's trainers take a `network_factory`): this module only calls it.
 """
 
+import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import flax.linen as nn
@@ -34,10 +38,24 @@ class NetworkConfig:
     # Floor on the normalizer std: a (near-)constant obs feature would otherwise get std=1e-6 (brax's
     # default floor) and float rounding in its mean would be amplified by 1e6.
     obs_std_min: float = struct.field(pytree_node=False, default=1e-2)
-    # REFORMA: the actor also takes a latent z [latent_dim] (from the factor encoder μ in phase 1, from the
-    # adaptation module ρ when deployed; rl/rma.py). 0: a memoryless policy of obs only (PPO, RARL, ROLAH).
+    # The actor also reads a latent z [latent_dim] (0: a policy of obs only). While training, `encoder` forms z;
+    # a deployed policy may get z from elsewhere (its params then hold no encoder).
     latent_dim: int = struct.field(pytree_node=False, default=0)
-    encoder_hidden: tuple[int, ...] = struct.field(pytree_node=False, default=(256, 128))
+    encoder: "Encoder | None" = struct.field(pytree_node=False, default=None)
+
+
+@dataclasses.dataclass(frozen=True)
+class Encoder:
+    """A latent z [latent_dim] = apply(params, obs, priv, side) that the actor reads besides obs, trained through the
+    actor's loss. `side(prev_state, last_action)` → [..., side_dim] is the per-step input it needs besides obs and
+    priv, formed from the previous step's state and the learner's own previous action (the critic sees it too).
+    Static and hashable: build one per architecture (a cached factory), so equal configs share compiled programs."""
+
+    latent_dim: int
+    side_dim: int
+    init: Callable[[jax.Array], Any]  # key → the encoder's parameters (ACParams.encoder)
+    apply: Callable[..., jax.Array]  # (ACParams, obs [..., obs_dim], priv [..., priv_dim], side) → z [..., latent]
+    side: Callable[[jax.Array, jax.Array], jax.Array]  # (s_{t−1} [..., S], a_{t−1} [..., A]) → [..., side_dim]
 
 
 class MLP(nn.Module):
@@ -89,9 +107,14 @@ class ACParams:
     actor: Params
     critic: Params
     obs_norm: running_statistics.RunningStatisticsState
-    encoder: Params | None  # REFORMA's factor encoder μ (rl/rma.py); None without a latent
+    encoder: Params | None  # the `Encoder`'s parameters (NetworkConfig.encoder); None without one
     # Static: the architecture travels with the params so the apply functions need no config argument.
     cfg: NetworkConfig = struct.field(pytree_node=False)
+
+
+def with_encoder(cfg: NetworkConfig, encoder: Encoder | None) -> NetworkConfig:
+    """`cfg` whose actor reads `encoder`'s latent (None: `cfg` unchanged)."""
+    return cfg if encoder is None else cfg.replace(latent_dim=encoder.latent_dim, encoder=encoder)
 
 
 def _actor(cfg: NetworkConfig, act_dim: int) -> Actor:
@@ -104,16 +127,22 @@ def _critic(cfg: NetworkConfig) -> Critic:
 
 def init_params(key: jax.Array, obs_dim: int, priv_dim: int, act_dim: int,
                 cfg: NetworkConfig | None = None) -> ACParams:
-    """Fresh parameters and an identity obs normalizer (mean 0, std 1). Vmappable over `key`."""
+    """Fresh parameters (and the encoder's, if `cfg` has one) and an identity obs normalizer (mean 0, std 1).
+    Vmappable over `key`."""
     cfg = NetworkConfig() if cfg is None else cfg
-    k_actor, k_critic = jax.random.split(key)
+    if cfg.encoder is not None and cfg.encoder.latent_dim != cfg.latent_dim:
+        raise ValueError(f"the encoder's latent_dim {cfg.encoder.latent_dim} != the actor's {cfg.latent_dim}")
+    k_net, k_enc = jax.random.split(key)
+    k_actor, k_critic = jax.random.split(k_net if cfg.encoder is not None else key)
+    side_dim = 0 if cfg.encoder is None else cfg.encoder.side_dim
     actor = _actor(cfg, act_dim).init(k_actor, jnp.zeros((obs_dim + cfg.latent_dim,)))
-    critic = _critic(cfg).init(k_critic, jnp.zeros((obs_dim + priv_dim,)))
+    critic = _critic(cfg).init(k_critic, jnp.zeros((obs_dim + priv_dim + side_dim,)))
     obs_norm = running_statistics.init_state(jnp.zeros((obs_dim,), jnp.float32))
     # brax leaves `std_eps` a float64 scalar outside jit; make every float leaf float32, as after `update`.
     obs_norm = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
                             else x, obs_norm)
-    return ACParams(actor=actor, critic=critic, obs_norm=obs_norm, encoder=None, cfg=cfg)
+    encoder = None if cfg.encoder is None else cfg.encoder.init(k_enc)
+    return ACParams(actor=actor, critic=critic, obs_norm=obs_norm, encoder=encoder, cfg=cfg)
 
 
 def normalize_obs(params: ACParams, obs: jax.Array) -> jax.Array:
@@ -127,12 +156,24 @@ def update_obs_norm(params: ACParams, obs: jax.Array) -> ACParams:
     return params.replace(obs_norm=obs_norm)
 
 
+def side_input(params: ACParams, prev_state: jax.Array, last_action: jax.Array) -> jax.Array:
+    """The encoder's per-step side input [..., side_dim] (zero-width for a learner without an encoder)."""
+    if params.cfg.encoder is None:
+        return jnp.zeros(prev_state.shape[:-1] + (0,), prev_state.dtype)
+    return params.cfg.encoder.side(prev_state, last_action)
+
+
+def latent(params: ACParams, obs: jax.Array, priv: jax.Array, side: jax.Array) -> jax.Array | None:
+    """z [..., latent_dim] from the learner's encoder, None for a learner without one."""
+    return None if params.encoder is None else params.cfg.encoder.apply(params, obs, priv, side)
+
+
 def _dist(params: ACParams, obs: jax.Array, z: jax.Array | None) -> tuple[jax.Array, jax.Array]:
     act_dim = params.actor["params"]["log_std"].shape[-1]
     x = normalize_obs(params, obs)
     if params.cfg.latent_dim:
         if z is None:
-            raise ValueError(f"this policy takes a latent z [{params.cfg.latent_dim}] (REFORMA) besides obs")
+            raise ValueError(f"this policy takes a latent z [{params.cfg.latent_dim}] besides obs")
         x = jnp.concatenate([x, z.astype(x.dtype)], axis=-1)
     elif z is not None:
         raise ValueError("this policy has no latent input (latent_dim = 0) but got z")
@@ -157,7 +198,7 @@ def sample_action(params: ACParams, obs: jax.Array, key: jax.Array,
       params: actor-critic parameters (unstacked; vmap for a herd).
       obs: [..., obs_dim] raw (unnormalized) actor observation.
       key: PRNG key.
-      z: [..., latent_dim] latent for a REFORMA policy (None otherwise).
+      z: [..., latent_dim] latent for a policy that reads one (None otherwise).
 
     Returns:
       action [..., act_dim] in [-1, 1], raw pre-tanh sample [..., act_dim], log_prob [...] of `action`
@@ -173,7 +214,8 @@ def sample_action(params: ACParams, obs: jax.Array, key: jax.Array,
 
 
 def deterministic_action(params: ACParams, obs: jax.Array, z: jax.Array | None = None) -> jax.Array:
-    """obs [..., obs_dim] (and z for REFORMA) -> tanh(mean) [..., act_dim] (the base Gaussian's mode, squashed)."""
+    """obs [..., obs_dim] (and z if the actor reads one) -> tanh(mean) [..., act_dim] (the base Gaussian's mode,
+    squashed)."""
     mean, _ = _dist(params, obs, z)
     return jnp.tanh(mean)
 
@@ -194,7 +236,8 @@ def entropy(params: ACParams, obs: jax.Array) -> jax.Array:
     return jnp.broadcast_to(jnp.sum(log_std + 0.5 * (1.0 + _LOG_2PI)), obs.shape[:-1])
 
 
-def value(params: ACParams, obs: jax.Array, priv: jax.Array) -> jax.Array:
-    """V(obs, priv) [...]: obs [..., obs_dim] is normalized, priv [..., priv_dim] is used as is."""
-    x = jnp.concatenate([normalize_obs(params, obs), priv.astype(obs.dtype)], axis=-1)
-    return _critic(params.cfg).apply(params.critic, x)
+def value(params: ACParams, obs: jax.Array, priv: jax.Array, side: jax.Array | None = None) -> jax.Array:
+    """V(obs, priv, side) [...]: obs [..., obs_dim] is normalized, priv [..., priv_dim] and the encoder's side input
+    [..., side_dim] (None without an encoder) are used as is."""
+    parts = [normalize_obs(params, obs), priv.astype(obs.dtype)] + ([] if side is None else [side.astype(obs.dtype)])
+    return _critic(params.cfg).apply(params.critic, jnp.concatenate(parts, axis=-1))

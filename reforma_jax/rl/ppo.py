@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from reforma_jax.rl import networks, rma
+from reforma_jax.rl import networks
 from reforma_jax.rl.networks import ACParams, NetworkConfig
 
 Metrics = dict[str, jax.Array]
@@ -45,15 +45,12 @@ class PPOConfig:
     actor_hidden: tuple[int, ...] = _static((64, 64))
     critic_hidden: tuple[int, ...] = _static((128, 128))
     init_log_std: float = _static(-0.5)
-    # REFORMA phase 1: a factor encoder μ (256, 128) → latent_dim feeds the actor (rl/rma.py); 0 = none.
-    latent_dim: int = _static(0)
-    encoder_hidden: tuple[int, ...] = _static((256, 128))
 
     @property
     def network(self) -> NetworkConfig:
+        """The learner's architecture, without an encoder (`with_encoder` adds one)."""
         return NetworkConfig(actor_hidden=tuple(self.actor_hidden), critic_hidden=tuple(self.critic_hidden),
-                             init_log_std=self.init_log_std, latent_dim=self.latent_dim,
-                             encoder_hidden=tuple(self.encoder_hidden))
+                             init_log_std=self.init_log_std)
 
 
 @struct.dataclass
@@ -61,8 +58,7 @@ class Transition:
     """One rollout, every field [T, B, ...].
 
     obs: [T, B, obs_dim] raw actor observation at s_t.
-    priv: [T, B, priv_dim] privileged critic input at s_t (priv_dim may be 0); for a protagonist with a factor
-      encoder, the side input (e_t, s_{t−1}, a^p_{t−1}) that μ needs besides obs (rl/rma.py).
+    priv: [T, B, priv_dim] privileged critic input at s_t (priv_dim may be 0).
     raw_action: [T, B, act_dim] pre-tanh sample (see `networks.sample_action`).
     log_prob: [T, B] behaviour log-prob of the squashed action.
     value: [T, B] V(s_t) (scaled units).
@@ -71,6 +67,7 @@ class Transition:
       step is bootstrapped from it; ignored where `terminated`.
     terminated: [T, B] 1 where s_{t+1} is terminal (failure: no bootstrap).
     done: [T, B] terminated OR truncated: an episode boundary that the GAE recursion does not cross.
+    side: [T, B, side_dim] the learner's encoder side input at s_t (`networks.Encoder`); None without an encoder.
     """
 
     obs: jax.Array
@@ -82,6 +79,7 @@ class Transition:
     next_value: jax.Array
     terminated: jax.Array
     done: jax.Array
+    side: jax.Array | None = None
 
 
 @struct.dataclass
@@ -94,6 +92,7 @@ class Batch:
     log_prob: jax.Array
     advantages: jax.Array
     returns: jax.Array
+    side: jax.Array | None = None
 
 
 @struct.dataclass
@@ -154,14 +153,14 @@ def ppo_loss(params: ACParams, batch: Batch, cfg: PPOConfig) -> tuple[jax.Array,
     if cfg.normalize_advantages:
         adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
 
-    z = rma.latent_or_none(params, batch.obs, batch.priv)  # REFORMA: μ is trained through the policy loss
+    z = networks.latent(params, batch.obs, batch.priv, batch.side)  # an encoder learns through the policy loss
     new_log_prob = networks.log_prob(params, batch.obs, batch.raw_action, z)
     log_ratio = new_log_prob - batch.log_prob
     ratio = jnp.exp(log_ratio)
     surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps) * adv)
     policy_loss = -jnp.mean(surrogate)
 
-    v = networks.value(params, batch.obs, batch.priv)
+    v = networks.value(params, batch.obs, batch.priv, batch.side)
     value_loss = jnp.mean(jnp.square(v - batch.returns))
     entropy = jnp.mean(networks.entropy(params, batch.obs))
 
@@ -185,22 +184,20 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 def _trainable(params: ACParams) -> dict:
     # Only the networks get gradients; the normalizer is updated by its own running statistics (and
-    # holds integer counts that jax.grad would reject). The factor encoder (None unless REFORMA) is trained too.
+    # holds integer counts that jax.grad would reject). The encoder (None without one) is trained too.
     return {"actor": params.actor, "critic": params.critic, "encoder": params.encoder}
 
 
-def init_train_state(key: jax.Array, obs_dim: int, priv_dim: int, act_dim: int, cfg: PPOConfig) -> TrainState:
-    """Fresh learner; vmappable over `key` to build a herd."""
-    k_net, k_enc = jax.random.split(key)
-    params = networks.init_params(k_net if cfg.latent_dim else key, obs_dim, priv_dim, act_dim, cfg.network)
-    if cfg.latent_dim:
-        params = params.replace(encoder=rma.init_encoder(k_enc, cfg.network))
+def init_train_state(key: jax.Array, obs_dim: int, priv_dim: int, act_dim: int, cfg: PPOConfig,
+                     encoder: networks.Encoder | None = None) -> TrainState:
+    """Fresh learner (with `encoder`'s latent, if given); vmappable over `key` to build a herd."""
+    params = networks.init_params(key, obs_dim, priv_dim, act_dim, networks.with_encoder(cfg.network, encoder))
     opt_state = make_optimizer(cfg).init(_trainable(params))
     return TrainState(params=params, opt_state=opt_state, step=jnp.zeros((), jnp.int32))
 
 
 # One compiled init per shape (eager flax init dispatches hundreds of tiny ops; the jitted one is ~3x faster on CPU).
-init_train_state_jit = jax.jit(init_train_state, static_argnums=(1, 2, 3, 4))
+init_train_state_jit = jax.jit(init_train_state, static_argnums=(1, 2, 3, 4, 5))
 
 
 def update(train_state: TrainState, transitions: Transition, key: jax.Array,
@@ -238,7 +235,8 @@ def update(train_state: TrainState, transitions: Transition, key: jax.Array,
     flat = lambda x: x.reshape((num_samples,) + x.shape[2:])  # noqa: E731
     batch = Batch(obs=flat(transitions.obs), priv=flat(transitions.priv),
                   raw_action=flat(transitions.raw_action), log_prob=flat(transitions.log_prob),
-                  advantages=flat(advantages), returns=flat(returns))
+                  advantages=flat(advantages), returns=flat(returns),
+                  side=None if transitions.side is None else flat(transitions.side))
 
     def loss_fn(trainable: dict, mb: Batch) -> tuple[jax.Array, Metrics]:
         return ppo_loss(params.replace(**trainable), mb, cfg)

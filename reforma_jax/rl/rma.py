@@ -5,14 +5,15 @@ Phase 1 (eq. 4): z_t = μ(e_t, s_t, s_{t−1}, a^p_{t−1}, ā_{t−1}) ∈ R^8,
 Phase 2 (eq. 5–6): π and μ frozen; ρ maps the last H steps of (s, ā, a^p) to ẑ_t, trained by MSE to z_t.
 Deployment: π(s_t, ā_{t−1}, ρ(history)), which sees no privileged input.
 
-Data layout. The protagonist's side input (what `Transition.priv` holds for REFORMA) is
-side_t = (e_t [7], s_{t−1} [16], a^p_{t−1} [4]) — the encoder's inputs that the policy observation
-obs_t = (s_t, ā_{t−1}) lacks. The env keeps a ring buffer of H entries h_j = (s_j, ā_{j−1}, a^p_{j−1}) [24]
-(`EnvState.history`, `tasks.history`), whose `window` orders it oldest → newest, zero-padded before the episode start.
+Data layout. μ's side input (`networks.Encoder.side`, `Transition.side`) is side_t = (s_{t−1} [16], a^p_{t−1} [4]):
+what μ needs besides obs_t = (s_t, ā_{t−1}) and e_t [7]. The env keeps a ring buffer of H entries
+h_j = (s_j, ā_{j−1}, a^p_{j−1}) [24] (`EnvState.history`, `tasks.history`), whose `window` orders it oldest → newest,
+zero-padded before the episode start.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import flax.linen as nn
@@ -27,7 +28,7 @@ from reforma_jax.sim.params import PRIV_DIM
 from reforma_jax.tasks import ACT_DIM, OBS_DIM, STATE_DIM
 from reforma_jax.tasks.history import HIST_DIM
 
-SIDE_DIM = PRIV_DIM + STATE_DIM + ACT_DIM  # (e_t, s_{t−1}, a^p_{t−1})
+SIDE_DIM = STATE_DIM + ACT_DIM  # μ's side input (s_{t−1}, a^p_{t−1})
 VARIANTS = ("reforma", "reforma-n")  # reforma-n: ρ sees no attacked action ā (only s and a^p)
 # ρ's temporal convolutions (RMA): (kernel, stride) per layer; a window needs at least MIN_HISTORY steps.
 CONVS = ((8, 4), (5, 1), (5, 1))
@@ -46,30 +47,36 @@ class FactorEncoder(nn.Module):
         return jnp.tanh(MLP(self.hidden, self.latent_dim, out_scale=1.0, name="mlp")(x))
 
 
-def side_input(priv: jax.Array, prev_state: jax.Array, last_ap: jax.Array) -> jax.Array:
-    """side_t = (e_t, s_{t−1}, a^p_{t−1}) [..., SIDE_DIM] from the env state's fields."""
-    return jnp.concatenate([priv, prev_state, last_ap], axis=-1)
+def side_input(prev_state: jax.Array, last_ap: jax.Array) -> jax.Array:
+    """side_t = (s_{t−1}, a^p_{t−1}) [..., SIDE_DIM]."""
+    return jnp.concatenate([prev_state, last_ap], axis=-1)
 
 
-def init_encoder(key: jax.Array, cfg: networks.NetworkConfig) -> Params:
-    enc = FactorEncoder(tuple(cfg.encoder_hidden), cfg.latent_dim)
-    return enc.init(key, jnp.zeros((PRIV_DIM + 2 * OBS_DIM,)))
-
-
-def factor_latent(params: ACParams, obs: jax.Array, side: jax.Array) -> jax.Array:
-    """z_t = μ(e_t, s_t, s_{t−1}, a^p_{t−1}, ā_{t−1}) [..., latent_dim]; obs [..., 20], side [..., 27].
+def factor_latent(params: ACParams, obs: jax.Array, priv: jax.Array, side: jax.Array) -> jax.Array:
+    """z_t = μ(e_t, s_t, s_{t−1}, a^p_{t−1}, ā_{t−1}) [..., latent_dim]; obs [..., 20], priv e_t [..., 7],
+    side [..., 20].
 
     s_{t−1} and a^p_{t−1} are normalized with the statistics of s_t and ā_{t−1} (same quantities one step apart);
     e_t is already in [−1, 1]."""
-    e, prev = side[..., :PRIV_DIM], side[..., PRIV_DIM:]
-    x = jnp.concatenate([e, networks.normalize_obs(params, obs), networks.normalize_obs(params, prev)], axis=-1)
-    enc = FactorEncoder(tuple(params.cfg.encoder_hidden), params.cfg.latent_dim)
+    x = jnp.concatenate([priv, networks.normalize_obs(params, obs), networks.normalize_obs(params, side)], axis=-1)
+    enc = FactorEncoder(tuple(params.cfg.encoder.hidden), params.cfg.latent_dim)
     return enc.apply(params.encoder, x)
 
 
-def latent_or_none(params: ACParams, obs: jax.Array, side: jax.Array) -> jax.Array | None:
-    """z_t for a protagonist with a factor encoder, None for a memoryless one (PPO, RARL, ROLAH)."""
-    return None if params.encoder is None else factor_latent(params, obs, side)
+@dataclasses.dataclass(frozen=True)
+class FactorEncoderSpec(networks.Encoder):
+    """μ as the PPO core's `networks.Encoder`: (e_t, s_t, ā_{t−1}, s_{t−1}, a^p_{t−1}) → z_t."""
+
+    hidden: tuple[int, ...] = (256, 128)
+
+
+@functools.cache
+def factor_encoder(latent_dim: int = 8, hidden: tuple[int, ...] = (256, 128)) -> FactorEncoderSpec:
+    """REFORMA's μ (eq. 4), one object per architecture (hashable: equal configs share compiled programs)."""
+    enc = FactorEncoder(tuple(hidden), latent_dim)
+    return FactorEncoderSpec(latent_dim=latent_dim, side_dim=SIDE_DIM,
+                             init=lambda key: enc.init(key, jnp.zeros((PRIV_DIM + 2 * OBS_DIM,))),
+                             apply=factor_latent, side=side_input, hidden=tuple(hidden))
 
 
 # --- phase 2: the adaptation module ρ (eq. 5) ---------------------------------------------------------------

@@ -7,7 +7,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from reforma_jax.rl import networks, rma
+from reforma_jax.rl import networks
 from reforma_jax.rl.networks import ACParams
 from reforma_jax.rl.ppo import Transition
 from reforma_jax.tasks import STATE_DIM, Disturbance, Env, EnvState, history
@@ -39,26 +39,25 @@ def _adv_value(adv: ACParams, obs: jax.Array, priv: jax.Array) -> jax.Array:
 
 
 # A deterministic protagonist: batched env state [N] → action [N, 4]. It picks what it may see: a deployed
-# `policy.Policy` reads only obs and the history window; `training_act` (phase-1 REFORMA) also reads e_t.
+# `policy.Policy` reads only obs and the history window; `training_act` may also read e_t through its encoder.
 Act = Callable[[EnvState], jax.Array]
 
 
 def obs_window(s: EnvState) -> jax.Array | None:
-    """The batch's history windows [B, H, 24] for ρ (tasks/history.py), None when the env keeps no history."""
+    """The batch's history windows [B, H, 24] (tasks/history.py), None when the env keeps no history."""
     return jax.vmap(history.window)(s.history, s.t) if s.history.shape[-2] else None
 
 
-def side(params: ACParams, priv: jax.Array, prev_state: jax.Array, last_ap: jax.Array) -> jax.Array:
-    """What the protagonist's critic (and factor encoder) sees besides obs: e_t, plus (s_{t−1}, a^p_{t−1}) for
-    REFORMA's μ (rl/rma.py)."""
-    return priv if params.encoder is None else rma.side_input(priv, prev_state, last_ap)
+def _side(params: ACParams, s: EnvState) -> jax.Array:
+    """The learner's encoder side input at s_t, from s_{t−1} and its own a_{t−1} (zero-width without an encoder)."""
+    return networks.side_input(params, s.prev_state, s.last_ap)
 
 
 def training_act(params: ACParams) -> Act:
-    """The protagonist as trained, deterministic: π(obs) or, in REFORMA's phase 1, π(obs, μ(e_t, …))."""
+    """The protagonist as trained, deterministic: π(obs), or π(obs, z) with z from its encoder."""
 
     def act(s: EnvState) -> jax.Array:
-        z = rma.latent_or_none(params, s.obs, side(params, s.priv, s.prev_state, s.last_ap))
+        z = networks.latent(params, s.obs, s.priv, _side(params, s))
         return networks.deterministic_action(params, s.obs, z)
 
     return act
@@ -87,8 +86,9 @@ def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array,
         if frozen_act is not None:
             action, tr = frozen_act(s), None
         else:
-            side_t = side(params, s.priv, s.prev_state, s.last_ap)
-            action, raw, logp = networks.sample_action(params, s.obs, k_p, rma.latent_or_none(params, s.obs, side_t))
+            side_t = _side(params, s)
+            action, raw, logp = networks.sample_action(params, s.obs, k_p,
+                                                       networks.latent(params, s.obs, s.priv, side_t))
         if adv is None:
             s2 = step(s, action, None)
         else:
@@ -96,12 +96,13 @@ def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array,
             a_adv, raw_a, logp_a = adversary_act(adv, adv_obs, k_a)
             s2 = step(s, action, a_adv)
         if frozen_act is None:
-            # s_{t+1}'s side input before any auto-reset: its previous state is s_t and a^p_t is `action`
-            side_next = side(params, s2.final_priv, s.obs[:, :STATE_DIM], action)
-            tr = Transition(obs=s.obs, priv=side_t, raw_action=raw, log_prob=logp,
-                            value=networks.value(params, s.obs, side_t), reward=s2.reward,
-                            next_value=networks.value(params, s2.final_obs, side_next), terminated=s2.terminated,
-                            done=s2.done)
+            # s_{t+1}'s side input before any auto-reset: its previous state is s_t and its own last action `action`
+            side_next = networks.side_input(params, s.obs[:, :STATE_DIM], action)
+            enc = params.encoder is not None
+            tr = Transition(obs=s.obs, priv=s.priv, raw_action=raw, log_prob=logp,
+                            value=networks.value(params, s.obs, s.priv, side_t if enc else None), reward=s2.reward,
+                            next_value=networks.value(params, s2.final_obs, s2.final_priv, side_next if enc else None),
+                            terminated=s2.terminated, done=s2.done, side=side_t if enc else None)
         tr_adv = None
         if adv is not None:
             k = logp_a.shape[0]

@@ -1,0 +1,101 @@
+"""Every method of the paper as data (DESIGN §7): one `Method` record each, over the same pieces.
+
+A record says how many adversaries the protagonist trains against (the herd, m) and how many of them attack at a
+time (worst k, paper eq. 3), how each episode's adversary strength α is drawn in training, what the protagonist
+sees (π(s_t, ā_{t−1}) or π(s_t, ā_{t−1}, z_t) with z_t from an encoder) and whether a second phase trains an
+adaptation module ρ that replaces the privileged latent at deployment. `train.py` builds its programs from the
+record; the PPO core (rl/ppo.py, rl/rollout.py, rl/networks.py) knows none of this.
+
+Adding a method is one `register(Method(...))` call (tests/test_train.py registers a toy one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+from reforma_jax.rl import rma
+from reforma_jax.rl.networks import Encoder
+
+DEFAULT = "reforma"  # what `python -m reforma_jax.train hover` trains
+
+
+def _factor_encoder(cfg: Any) -> Encoder:
+    return rma.factor_encoder(int(cfg.latent_dim), tuple(cfg.encoder_hidden))
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One learner of the paper, as data.
+
+    name: the `--method` value.
+    herd_size, worst_k: m adversaries, k of which attack each iteration (an int, or a share of m such as "30%");
+      0, 0: no adversary.
+    alpha: training α ~ U[lo, hi] × α_train per episode: (0, 0) none, (1, 1) fixed α_train, (0, 1.2) REFORMA's range.
+    encoder: cfg → the protagonist's `networks.Encoder` (its latent z_t); None: π(s_t, ā_{t−1}).
+    latent_dim: z_t's size when there is an encoder (the default of `TrainConfig.latent_dim`).
+    adaptation: phase 2's ρ variant (rl/rma.py: "reforma" reads ā, "reforma-n" does not); None: one phase.
+    """
+
+    name: str
+    summary: str
+    herd_size: int = 0
+    worst_k: int | str = 0
+    alpha: tuple[float, float] = (0.0, 0.0)
+    encoder: Callable[[Any], Encoder] | None = None
+    latent_dim: int = 0
+    adaptation: str | None = None
+
+    def __post_init__(self):
+        lo, hi = self.alpha
+        if not 0.0 <= lo <= hi:
+            raise ValueError(f"method {self.name}: alpha scale must satisfy 0 <= lo <= hi, got {self.alpha}")
+        if (self.herd_size == 0) != (hi == 0.0):
+            raise ValueError(f"method {self.name}: a herd needs a training α > 0 and α > 0 needs a herd")
+        if self.adaptation is not None and (self.encoder is None or self.adaptation not in rma.VARIANTS):
+            raise ValueError(f"method {self.name}: adaptation needs an encoder and one of {rma.VARIANTS}")
+        if (self.encoder is None) != (self.latent_dim == 0):
+            raise ValueError(f"method {self.name}: an encoder needs latent_dim >= 1, and latent_dim an encoder")
+
+    @property
+    def phases(self) -> tuple[str, ...]:
+        return ("phase1", "phase2") if self.adaptation else ("phase1",)
+
+    def alpha_range(self, alpha_train: float) -> tuple[float, float]:
+        """The per-episode training α range for this method at α_train (clipped to [0, 1])."""
+        lo, hi = self.alpha
+        return min(1.0, lo * alpha_train), min(1.0, hi * alpha_train)
+
+
+METHODS: dict[str, Method] = {}
+
+
+def register(method: Method) -> Method:
+    """Add `method` to the table (`--method NAME` then trains it); a name may be registered once."""
+    if method.name in METHODS and METHODS[method.name] != method:
+        raise ValueError(f"method {method.name!r} is already registered")
+    METHODS[method.name] = method
+    return method
+
+
+def get(name: str) -> Method:
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; valid: {', '.join(METHODS)}")
+    return METHODS[name]
+
+
+def names() -> tuple[str, ...]:
+    """The registered methods in table order (the paper's, then any added)."""
+    return tuple(METHODS)
+
+
+register(Method("ppo", "PPO with the same physical randomization, no adversary"))
+register(Method("rarl", "RARL: one adversary at fixed α_train", herd_size=1, worst_k=1, alpha=(1.0, 1.0)))
+register(Method("rolah", "ROLAH: a herd of 10, the worst 3 attack, fixed α_train", herd_size=10, worst_k="30%",
+                alpha=(1.0, 1.0)))
+register(Method("reforma", "REFORMA: ROLAH's herd, α ~ U[0, 1.2 α_train], factor encoder μ, then ρ(s, ā, a^p)",
+                herd_size=10, worst_k="30%", alpha=(0.0, 1.2), encoder=_factor_encoder, latent_dim=8,
+                adaptation="reforma"))
+register(Method("reforma-n", "REFORMA-n: REFORMA whose ρ does not read the attacked action ā", herd_size=10,
+                worst_k="30%", alpha=(0.0, 1.2), encoder=_factor_encoder, latent_dim=8, adaptation="reforma-n"))

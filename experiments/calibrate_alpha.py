@@ -20,12 +20,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import tasks
+from reforma_jax import prng, tasks
 from reforma_jax.config import build_config
 from reforma_jax.policy import act_fn, load_policy
-from reforma_jax.rl import attack, ppo, rollout
+from reforma_jax.rl import attack, rollout
 from reforma_jax.rundir import RunDir
 from reforma_jax.train import run, versions
+from reforma_jax.treeutil import stack
 
 GRID = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.4)
 
@@ -49,23 +50,20 @@ def main() -> None:
     prot, _ = load_policy(RunDir(run_dir).policy(0))
     print(f"protagonist loaded from {run_dir} ({time.perf_counter() - t0:.0f} s)", flush=True)
     env = tasks.make("hover")
-    cfg = ppo.PPOConfig(num_minibatches=4)
+    budget = attack.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs, unroll=32)
     keys = jax.random.split(jax.random.PRNGKey(2026), args.episodes)
-    strongest = jax.jit(attack.make_strongest_attack(env, cfg, args.adv_envs, 32, args.adv_iters, keys))
     base = float(jnp.mean(jax.jit(lambda k: rollout.episode_returns(env, act_fn(prot), k))(keys)))
     rows = []
     for alpha in GRID:
         t1 = time.perf_counter()
-        fresh = attack.fresh_adversaries(jax.random.PRNGKey(int(alpha * 1e4) + 1), args.adv_seeds, cfg)
-        seeds = jax.random.split(jax.random.PRNGKey(int(alpha * 1e4)), args.adv_seeds)
-        per_seed = np.asarray(strongest(prot, fresh, seeds, jnp.float32(alpha)))
+        key = prng.stream(jax.random.PRNGKey(2026), f"calibrate/alpha={alpha:g}")
+        per_seed = np.asarray(attack.learned_attack(env, stack([prot]), alpha, budget, key, keys).returns[0])
         rows.append({"alpha": alpha, "return_per_adv_seed": per_seed.tolist(), "strongest": float(per_seed.min()),
                      "drop": float(1 - per_seed.min() / base), "seconds": time.perf_counter() - t1})
         print(rows[-1], flush=True)
     chosen = next((r["alpha"] for r in rows if r["drop"] >= 1 / 3), 0.4)
     res = {"undisturbed_return": base, "rows": rows, "alpha_train": chosen, "rule": "smallest α with drop >= 1/3",
-           "adversary_budget": {"seeds": args.adv_seeds, "envs": args.adv_envs, "iterations": args.adv_iters,
-                                "unroll": 32, "env_steps_per_adversary": args.adv_envs * 32 * args.adv_iters},
+           "adversary_budget": budget.as_dict(),
            "eval_episodes": args.episodes, "protagonist_run": str(run_dir), "versions": versions(),
            "wall_s": time.perf_counter() - t0}
     (out / "alpha_calibration.json").write_text(json.dumps(res, indent=2))

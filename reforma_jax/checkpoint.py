@@ -1,13 +1,11 @@
-"""Checkpointing of whole train states (periodic, resumable) and small one-off pytree exports, on Orbax.
+"""Checkpointing of whole train states (periodic, resumable), on Orbax. (Deployable policies are one-file
+exports: reforma_jax/policy.py.)
 
 Layout of a training checkpoint directory (one Orbax ``CheckpointManager`` directory)::
 
     ckpt_dir/<step>/state/      the train-state pytree (Orbax StandardSave)
     ckpt_dir/<step>/config/     the run config (JSON)
     ckpt_dir/<step>/manifest/   per-leaf path, shape, dtype, PRNG impl and sha256 (JSON, written by us)
-
-An export made by :func:`save_pytree` is one such step directory on its own, with ``meta`` instead of
-``config``.
 
 Why the manifest: Orbax casts a stored array to the dtype that the restore template asks for without a
 word (float32 -> int32 restores "fine"), and it has no checksum of its own over the values, so data that
@@ -35,8 +33,6 @@ import contextlib
 import hashlib
 import json
 import math
-import os
-import shutil
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -46,10 +42,10 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-__all__ = ["CheckpointError", "latest_step", "load_pytree", "restore", "save", "save_pytree"]
+__all__ = ["CheckpointError", "latest_step", "restore", "save"]
 
 FORMAT = "reforma_jax.checkpoint/1"
-STATE, CONFIG, META, MANIFEST = "state", "config", "meta", "manifest"
+STATE, CONFIG, MANIFEST = "state", "config", "manifest"
 _TMP_MARK = ".orbax-checkpoint-tmp"  # Orbax's suffix for unfinished directories.
 _MISSING = "<missing>"
 _MAX_LISTED = 5  # Differences listed per error message; the rest are counted.
@@ -388,65 +384,3 @@ def restore(ckpt_dir: str | Path, template: Any, *, step: int | None = None,
                 raise CheckpointError(f"config mismatch with checkpoint {where}: " + "; ".join(diffs))
         state = _restore_state(restore_fn, template, _check_manifest(manifest, where), where)
     return state, config, step
-
-
-# --- public API: one-off exports --------------------------------------------------------------------------
-
-
-def _replace_dir(new: Path, final: Path) -> None:
-    """Puts the finished directory `new` at `final`; the old `final` is moved aside first, then deleted."""
-    old = final.with_name(final.name + ".old")
-    shutil.rmtree(old, ignore_errors=True)
-    os.replace(final, old)
-    os.replace(new, final)
-    shutil.rmtree(old, ignore_errors=True)
-
-
-def save_pytree(path: str | Path, tree: Any, meta: dict, *, overwrite: bool = False) -> Path:
-    """Writes `tree` (a pytree of arrays) and JSON-able `meta` to the directory `path`, atomically.
-
-    An existing `path` is an error unless `overwrite`; then the new export is written completely next to it
-    before it takes the old one's place.
-    """
-    path = Path(path).absolute()
-    meta = _json_safe(meta, "meta")
-    if path.exists() and not overwrite:
-        raise CheckpointError(f"export already exists (pass overwrite=True to replace it): {path}")
-    with _wrap_errors(f"cannot prepare the tree for saving to {path}"):
-        saveable, manifest = _encode(tree)
-    args = ocp.args.Composite(**{STATE: ocp.args.StandardSave(saveable), META: ocp.args.JsonSave(meta),
-                                 MANIFEST: ocp.args.JsonSave(manifest)})
-    # Replacing: write the new export completely beside the old one first, then swap.
-    dest = path.with_name(path.name + ".new") if path.exists() else path
-    with _wrap_errors(f"saving export {path} failed"):
-        if dest != path:
-            shutil.rmtree(dest, ignore_errors=True)  # A leftover of an earlier interrupted replace.
-        path.parent.mkdir(parents=True, exist_ok=True)
-        ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
-        try:
-            ckptr.save(dest, args=args)  # Orbax: tmp dir + rename, synchronous.
-        finally:
-            ckptr.close()
-        if dest != path:
-            _replace_dir(dest, path)
-    return path
-
-
-def load_pytree(path: str | Path, template: Any) -> tuple[Any, dict]:
-    """Reads `(tree, meta)` written by `save_pytree` onto the structure/shapes/dtypes of `template`."""
-    path = Path(path).absolute()
-    if not path.is_dir():
-        raise CheckpointError(f"export does not exist: {path}")
-    if not _is_complete(path, (STATE, META, MANIFEST)):
-        raise CheckpointError(f"not a finished export (missing {STATE}/, {META}/ or {MANIFEST}/): {path}")
-    ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
-    try:
-        restore_fn = lambda args: ckptr.restore(path, args=args)  # noqa: E731
-        with _wrap_errors(f"export meta/manifest is corrupt or unreadable in {path}"):
-            items = restore_fn(ocp.args.Composite(**{META: ocp.args.JsonRestore(),
-                                                     MANIFEST: ocp.args.JsonRestore()}))
-            meta, manifest = items[META], items[MANIFEST]
-        tree = _restore_state(restore_fn, template, _check_manifest(manifest, str(path)), str(path))
-    finally:
-        ckptr.close()
-    return tree, meta

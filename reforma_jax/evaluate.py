@@ -31,45 +31,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import checkpoint, rundir, tasks
+from reforma_jax import checkpoint, prng, rundir, tasks
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
 from reforma_jax.policy import Policy, act_fn, load_policy
-from reforma_jax.rl import attack, ppo, rollout
+from reforma_jax.rl import attack, rollout
+from reforma_jax.rl.attack import AttackBudget
 from reforma_jax.runlog import check_writable, write_json
 from reforma_jax.treeutil import stack
 
+DEFAULT_BUDGET = AttackBudget()
 FIXED = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ")
 LEARNED_MULTIPLES = (0.5, 1.0, 1.5)  # × α_train (DESIGN §6)
 PAPER_ALPHAS = (0.005, 0.01, 0.015)  # the paper's literal values: extra rows
 CATEGORIES = {"noise": ("noiseX", "noiseY", "noiseZ"), "random": ("randomX", "randomY", "randomZ")}
-
-
-@dataclasses.dataclass(frozen=True)
-class AttackBudget:
-    """The learned adversary's fixed budget: `seeds` fresh adversaries per policy and α, each trained for
-    `iterations` PPO iterations of `envs` × `unroll` env steps; the strongest counts."""
-
-    seeds: int = 3
-    iterations: int = 60
-    envs: int = 2048
-    unroll: int = 32
-    minibatches: int = 4
-
-    def __post_init__(self):
-        for f in dataclasses.fields(self):
-            if int(getattr(self, f.name)) < 1:
-                raise ValueError(f"attack budget: {f.name} must be >= 1, got {getattr(self, f.name)}")
-        if (self.envs * self.unroll) % self.minibatches:
-            raise ValueError(f"attack budget: envs x unroll = {self.envs * self.unroll} is not divisible by "
-                             f"minibatches = {self.minibatches}")
-
-    @property
-    def env_steps(self) -> int:
-        return self.iterations * self.envs * self.unroll
-
-    def as_dict(self) -> dict[str, int]:
-        """The fields plus the env steps per adversary (what results record)."""
-        return {**dataclasses.asdict(self), "env_steps_per_adversary": self.env_steps}
 
 
 def learned_conditions(alpha_train: float = ALPHA_TRAIN, literal: bool = True) -> list[tuple[str, float]]:
@@ -85,17 +59,14 @@ def load_run(run_dir: str | Path) -> tuple[TrainConfig, Policy]:
 
 
 @functools.lru_cache(maxsize=16)
-def _programs(task_cfg: tasks.TaskConfig, history_len: int, episodes: int, seed: int, budget: AttackBudget):
-    """The jitted, seed-vmapped evaluation programs of one task (memoized: every run of a table reuses them, and
-    the disturbance and α are data, so no condition recompiles)."""
+def _programs(task_cfg: tasks.TaskConfig, history_len: int, episodes: int, seed: int):
+    """The evaluation env, its common episodes and the jitted, seed-vmapped clean evaluation (memoized: every run of
+    a table reuses them, and the disturbance is data, so no condition recompiles)."""
     env = tasks.Env(dataclasses.replace(task_cfg, alpha_range=(0.0, 0.0), alpha_norm=1.0, history_len=history_len))
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)  # common random numbers for every method
     clean = jax.jit(jax.vmap(lambda p, d: jnp.mean(rollout.episode_returns(env, act_fn(p), keys, d)),
                              in_axes=(0, None)))
-    cfg = ppo.PPOConfig(num_minibatches=budget.minibatches)
-    strongest = jax.jit(jax.vmap(attack.make_strongest_attack(env, cfg, budget.envs, budget.unroll, budget.iterations,
-                                                              keys), in_axes=(0, 0, 0, None)))
-    return clean, strongest
+    return env, keys, clean
 
 
 def seed_count(policies: Policy) -> int:
@@ -105,7 +76,7 @@ def seed_count(policies: Policy) -> int:
 
 def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
                       fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
-                      budget: AttackBudget = AttackBudget(), log=print,
+                      budget: AttackBudget = DEFAULT_BUDGET, log=print,
                       out: dict[str, list[float]] | None = None,
                       on_condition: Callable[[], None] | None = None) -> dict[str, list[float]]:
     """{condition: mean normalized return per policy seed} for stacked `policies` [S].
@@ -115,30 +86,25 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
     `out` as each condition finishes (pass a dict to keep them if the evaluation is interrupted), and
     `on_condition()` is called then (to write them to disk: a process killed while the GPU is busy never sees
     its SIGTERM, so what is kept must already be saved). Conditions already in `out` are not evaluated again (a
-    resumed evaluation); the adversary seeds of a learned condition depend on its position j in `learned`, so a
-    resume passes the same list."""
+    resumed evaluation); the adversaries of a learned condition are a named stream of its name and `seed`, so a
+    condition's numbers do not depend on which others are evaluated with it."""
     done = on_condition or (lambda: None)
-    clean, strongest = _programs(task_cfg, policies.history_len, episodes, seed, budget)
-    n_seeds = seed_count(policies)
+    env, keys, clean = _programs(task_cfg, policies.history_len, episodes, seed)
     out = {} if out is None else out
     for name in fixed:
         if name not in out:
             out[name] = np.asarray(clean(policies, tasks.Disturbance.parse(name))).tolist()
             done()
-    if learned:
-        cfg = ppo.PPOConfig(num_minibatches=budget.minibatches)
-        for j, (name, alpha) in enumerate(learned):
-            if name in out:
-                continue
-            t0 = time.perf_counter()
-            fresh = stack([attack.fresh_adversaries(jax.random.PRNGKey(seed + 7919 * j + i), budget.seeds, cfg)
-                           for i in range(n_seeds)])
-            k = jax.random.split(jax.random.PRNGKey(seed + 104729 + j), n_seeds * budget.seeds)
-            per_adv = np.asarray(strongest(policies, fresh, k.reshape(n_seeds, budget.seeds, -1), jnp.float32(alpha)))
-            out[name] = per_adv.min(axis=1).tolist()  # the strongest adversary seed counts
-            out[name + ":per_adversary"] = per_adv.tolist()
-            done()
-            log(f"  {name} (α = {alpha:g}): {per_adv.min(axis=1).mean():.3f} ({time.perf_counter() - t0:.0f} s)")
+    for name, alpha in learned or ():
+        if name in out:
+            continue
+        t0 = time.perf_counter()
+        res = attack.learned_attack(env, policies, alpha, budget, prng.stream(jax.random.PRNGKey(seed), name), keys)
+        per_adv = np.asarray(res.returns)
+        out[name] = np.asarray(res.strongest_return).tolist()  # the strongest adversary seed counts
+        out[name + ":per_adversary"] = per_adv.tolist()
+        done()
+        log(f"  {name} (α = {alpha:g}): {np.mean(out[name]):.3f} ({time.perf_counter() - t0:.0f} s)")
     return out
 
 
@@ -164,7 +130,7 @@ def summarize(per_cond: dict[str, list[float]], learned_main: list[str]) -> dict
 
 
 def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int = 12345, task: str | None = None,
-                  learned: bool = True, literal: bool = True, budget: AttackBudget = AttackBudget(),
+                  learned: bool = True, literal: bool = True, budget: AttackBudget = DEFAULT_BUDGET,
                   alpha_train: float = ALPHA_TRAIN, log=print,
                   previous: list[dict[str, Any]] = (),
                   save: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:

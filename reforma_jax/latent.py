@@ -24,12 +24,12 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from reforma_jax import checkpoint, rundir, tasks
+from reforma_jax import checkpoint, prng, rundir, tasks
 from reforma_jax import policy as pol
 from reforma_jax.config import TrainConfig
-from reforma_jax.rl import attack, networks, ppo, rma, rollout
+from reforma_jax.rl import attack, networks, rma, rollout
 from reforma_jax.rl.networks import ACParams
-from reforma_jax.treeutil import index
+from reforma_jax.treeutil import index, stack
 
 
 def staircase(levels: list[float] | np.ndarray, every: int) -> np.ndarray:
@@ -102,18 +102,16 @@ def trace(env: tasks.Env, policy: pol.Policy, adversary: ACParams, keys: jax.Arr
 def fresh_adversary(task_cfg: tasks.TaskConfig, policy: pol.Policy, alpha: float, *, seeds: int, iterations: int,
                     envs: int, unroll: int = 32, minibatches: int = 4, episodes: int = 64,
                     seed: int = 0) -> tuple[ACParams, list[float]]:
-    """The strongest of `seeds` fresh adversaries trained (rl/attack.py) against the frozen deployed `policy` at a
-    fixed α on `task_cfg`'s episodes → (its params, each seed's mean attacked return on `episodes` episodes)."""
+    """The strongest of `seeds` fresh adversaries trained (the one learned attack, `rl.attack.learned_attack`)
+    against the frozen deployed `policy` at a fixed α on `task_cfg`'s episodes → (its params, each seed's mean
+    attacked return on `episodes` episodes)."""
     env = tasks.Env(dataclasses.replace(task_cfg, alpha_range=(0.0, 0.0), alpha_norm=1.0,
                                         history_len=policy.history_len))
-    cfg = ppo.PPOConfig(num_minibatches=minibatches)
-    eval_keys = jax.random.split(jax.random.PRNGKey(seed + 31), episodes)
-    train_all = jax.jit(attack.make_trained_attack(env, cfg, envs, unroll, iterations, eval_keys))
-    fresh = attack.fresh_adversaries(jax.random.PRNGKey(seed), seeds, cfg)
-    params, scores = train_all(policy, fresh, jax.random.split(jax.random.PRNGKey(seed + 1), seeds),
-                               jnp.float32(alpha))
-    scores = np.asarray(scores)
-    return index(params, int(np.argmin(scores))), scores.tolist()
+    budget = attack.AttackBudget(seeds=seeds, iterations=iterations, envs=envs, unroll=unroll, minibatches=minibatches)
+    key = jax.random.PRNGKey(seed)
+    keys = jax.random.split(prng.stream(key, "latent/attack-episodes"), episodes)
+    res = attack.learned_attack(env, stack([policy]), alpha, budget, key, keys)
+    return index(index(res.adversaries, 0), int(res.strongest[0])), np.asarray(res.returns[0]).tolist()
 
 
 def fit_readout(z: np.ndarray, alpha: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -9,6 +9,7 @@ the arrays and a JSON meta with the config they need).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -71,8 +72,10 @@ def export_policy(path: str | Path, policy: Policy, meta: dict[str, Any]) -> Pat
     tree = {"actor": params.actor, "obs_norm": params.obs_norm}
     if policy.rho is not None:
         tree["rho"] = policy.rho
-    state = jax.tree.map(np.asarray, serialization.to_state_dict(jax.device_get(tree)))
-    data = serialization.msgpack_serialize({"format": FORMAT, "meta": json.dumps(meta), "params": state})
+    params_bytes = serialization.msgpack_serialize(jax.tree.map(np.asarray, serialization.to_state_dict(
+        jax.device_get(tree))))
+    data = serialization.msgpack_serialize({"format": FORMAT, "meta": json.dumps(meta), "params": params_bytes,
+                                            "sha256": hashlib.sha256(params_bytes).hexdigest()})
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
@@ -89,6 +92,8 @@ def load_policy(path: str | Path) -> tuple[Policy, dict[str, Any]]:
         payload = serialization.msgpack_restore(path.read_bytes())
         if payload.get("format") != FORMAT:
             raise ValueError(f"format {payload.get('format')!r}, expected {FORMAT!r}")
+        if hashlib.sha256(payload["params"]).hexdigest() != payload["sha256"]:
+            raise ValueError("the arrays do not match their checksum (the file is damaged)")
         meta = json.loads(payload["meta"])
         net = meta["network"]
         cfg = NetworkConfig(actor_hidden=tuple(net["actor_hidden"]), init_log_std=net["init_log_std"],
@@ -102,7 +107,7 @@ def load_policy(path: str | Path) -> tuple[Policy, dict[str, Any]]:
         tree = {"actor": template.actor, "obs_norm": template.obs_norm}
         if variant:
             tree["rho"] = rma.init_adapt(jax.random.PRNGKey(0), history_len, cfg.latent_dim, variant, 1e-3).rho
-        restored = serialization.from_state_dict(tree, payload["params"])
+        restored = serialization.from_state_dict(tree, serialization.msgpack_restore(payload["params"]))
         for want, got in zip(jax.tree.leaves(tree), jax.tree.leaves(restored), strict=True):
             if np.shape(want) != np.shape(got):
                 raise ValueError(f"an array of shape {np.shape(got)} where the config gives {np.shape(want)}")

@@ -41,12 +41,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import checkpoint, rundir, tasks
+from reforma_jax import checkpoint, prng, rundir, tasks
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
-from reforma_jax.evaluate import AttackBudget
 from reforma_jax.policy import Policy, act_fn, load_policy
-from reforma_jax.rl import attack, networks, ppo
+from reforma_jax.rl import attack, networks
+from reforma_jax.rl.attack import AttackBudget
 from reforma_jax.sim import quadrotor as Q
+from reforma_jax.treeutil import index, stack
 
 DISTURBANCES = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ", "learned")
 BACKENDS = ("egl", "osmesa", "glfw")  # MUJOCO_GL values this module can render with
@@ -186,12 +187,11 @@ def _flight_program(env: tasks.Env, steps: int, with_adversary: bool):
 
 def train_adversary(env: tasks.Env, policy: Policy, alpha: float, budget: AttackBudget = VIDEO_BUDGET,
                     seed: int = 0) -> networks.ACParams:
-    """A fresh adversary trained against the frozen `policy` at α (`rl.attack.make_attack`) → its parameters."""
-    cfg = ppo.PPOConfig(num_minibatches=budget.minibatches)
-    fresh = jax.tree.map(lambda x: x[0], attack.fresh_adversaries(jax.random.PRNGKey(seed), 1, cfg))
-    run = jax.jit(attack.make_attack(env, cfg, budget.envs, budget.unroll, budget.iterations))
-    trained, _ = run(policy, fresh, jax.random.PRNGKey(seed + 1), jnp.float32(alpha))
-    return trained.params
+    """The strongest of `budget.seeds` fresh adversaries trained against the frozen `policy` at α (the one learned
+    attack, `rl.attack.learned_attack`, picked on 16 episodes of the env) → its parameters."""
+    keys = jax.random.split(prng.stream(jax.random.PRNGKey(seed), "render/attack-episodes"), 16)
+    res = attack.learned_attack(env, stack([policy]), alpha, budget, jax.random.PRNGKey(seed), keys)
+    return index(index(res.adversaries, 0), int(res.strongest[0]))
 
 
 def fly(env: tasks.Env, policy: Policy, *, disturbance: str = "none", adversary: networks.ACParams | None = None,

@@ -12,6 +12,7 @@ from reforma_jax.config import build_config
 from reforma_jax.policy import Policy
 from reforma_jax.rl import attack, herd, networks, ppo, rollout
 from reforma_jax.sim.params import PRIV_DIM
+from reforma_jax.treeutil import stack
 
 SMALL = ppo.PPOConfig(num_minibatches=2, num_epochs=2, actor_hidden=(16, 16), critic_hidden=(16, 16), lr=1e-3)
 
@@ -120,3 +121,25 @@ def test_learned_adversary_lowers_frozen_protagonist_return():
     r_fresh, r_trained = float(ev(fresh_state.params)), float(ev(adv.params))
     print(f"\nprotagonist return: fresh adversary {r_fresh:.3f}, trained adversary {r_trained:.3f}")
     assert r_trained < r_fresh - 0.05
+
+
+def test_one_learned_attack_over_policy_and_adversary_seeds():
+    """`attack.learned_attack`: n fresh adversaries per policy seed in one program, α traced (a second α reuses the
+    compiled program), the strongest picked on the selection episodes and scored on the scoring ones."""
+    env = tasks.make("hover", randomize=False, episode_s=0.5, start_halfwidth=0.1)
+    cfg = ppo.PPOConfig(actor_hidden=(16, 16), critic_hidden=(16, 16))
+    policies = stack([Policy(networks.init_params(jax.random.PRNGKey(i), tasks.OBS_DIM, 0, tasks.ACT_DIM,
+                                                  cfg.network)) for i in range(2)])
+    budget = attack.AttackBudget(seeds=3, iterations=2, envs=16, unroll=8, minibatches=2)
+    score, select = (jax.random.split(jax.random.PRNGKey(k), 8) for k in (1, 2))
+    res = attack.learned_attack(env, policies, 0.5, budget, jax.random.PRNGKey(3), score, select)
+    assert res.returns.shape == res.selection.shape == (2, 3) and res.strongest.shape == (2,)
+    np.testing.assert_array_equal(np.asarray(res.strongest), np.argmin(np.asarray(res.selection), axis=1))
+    np.testing.assert_array_equal(np.asarray(res.strongest_return),
+                                  np.asarray(res.returns)[np.arange(2), np.asarray(res.strongest)])
+    assert not np.array_equal(np.asarray(res.returns), np.asarray(res.selection))  # two episode sets
+    program = attack.make_learned_attack(env, budget, 8, 8)
+    before = program._cache_size()
+    again = attack.learned_attack(env, policies, 0.9, budget, jax.random.PRNGKey(3), score, select)
+    assert program._cache_size() == before  # α is data: no recompile
+    assert not np.array_equal(np.asarray(again.returns), np.asarray(res.returns))

@@ -1,9 +1,12 @@
 """The learned-adversary attack (paper §IV-B): a fresh adversary trained by the shared PPO core to minimize a
 frozen, deployed protagonist's return at a given α, then evaluated deterministically. Several adversary seeds
-are vmapped; the strongest counts (a weak attack must not flatter a policy)."""
+and policy seeds are vmapped in one program (`learned_attack`); the strongest counts (a weak attack must not flatter
+a policy)."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import Any
 
 import flax.struct
@@ -11,10 +14,11 @@ import jax
 import jax.numpy as jnp
 
 from reforma_jax import policy as pol
-from reforma_jax import tasks
+from reforma_jax import prng, tasks
 from reforma_jax.rl import herd, networks, ppo, rollout
 from reforma_jax.rl.networks import ACParams
 from reforma_jax.sim.params import PRIV_DIM
+from reforma_jax.treeutil import stack
 
 
 @flax.struct.dataclass
@@ -65,29 +69,92 @@ def attacked_returns(env: tasks.Env, policy: pol.Policy, adversary: ACParams, ke
     return rollout.episode_returns(env, pol.act_fn(policy), keys, adversary=adv, alpha=alpha)
 
 
-def make_trained_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int,
-                        eval_keys: jax.Array) -> Any:
-    """→ attack(policy, adversaries [n], keys [n], alpha) → (trained adversary params [n], mean return [n] of the
-    policy against each on the evaluation episodes `eval_keys`): n fresh adversary seeds trained against the
-    frozen policy, iterations × num_envs × unroll env steps each. Pure and jittable."""
-    attack = make_attack(env, cfg, num_envs, unroll, iterations)
+@dataclasses.dataclass(frozen=True)
+class AttackBudget:
+    """The learned adversary's budget: `seeds` fresh adversaries per policy and α, each trained for `iterations` PPO
+    iterations of `envs` × `unroll` env steps; the strongest counts."""
 
-    def run(policy: pol.Policy, adversaries: ppo.TrainState, keys: jax.Array,
-            alpha: jax.Array) -> tuple[ACParams, jax.Array]:
-        trained, _ = jax.vmap(attack, in_axes=(None, 0, 0, None))(policy, adversaries, keys, alpha)
-        returns = jax.vmap(lambda a: jnp.mean(attacked_returns(env, policy, a, eval_keys, alpha)))(trained.params)
-        return trained.params, returns
+    seeds: int = 3
+    iterations: int = 60
+    envs: int = 2048
+    unroll: int = 32
+    minibatches: int = 4
 
-    return run
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            if int(getattr(self, f.name)) < 1:
+                raise ValueError(f"attack budget: {f.name} must be >= 1, got {getattr(self, f.name)}")
+        if (self.envs * self.unroll) % self.minibatches:
+            raise ValueError(f"attack budget: envs x unroll = {self.envs * self.unroll} is not divisible by "
+                             f"minibatches = {self.minibatches}")
+
+    @property
+    def env_steps(self) -> int:
+        return self.iterations * self.envs * self.unroll
+
+    @property
+    def ppo(self) -> ppo.PPOConfig:
+        return ppo.PPOConfig(num_minibatches=self.minibatches)
+
+    def as_dict(self) -> dict[str, int]:
+        """The fields plus the env steps per adversary (what results record)."""
+        return {**dataclasses.asdict(self), "env_steps_per_adversary": self.env_steps}
 
 
-def make_strongest_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int,
-                          eval_keys: jax.Array) -> Any:
-    """→ strongest(policy, adversaries [n], keys [n], alpha) → mean return [n] of the policy against each of n
-    freshly trained adversary seeds on the evaluation episodes `eval_keys` (the attack's result is the min).
+@flax.struct.dataclass
+class AttackResult:
+    """n fresh adversaries trained against each of S frozen policies at one α.
 
-    Pure and jittable; vmap it over a stack of policies (e.g. the seeds of a run) with `in_axes=(0, 0, 0, None)`.
-    The budget per adversary seed is iterations × num_envs × unroll env steps.
-    """
-    run = make_trained_attack(env, cfg, num_envs, unroll, iterations, eval_keys)
-    return lambda policy, adversaries, keys, alpha: run(policy, adversaries, keys, alpha)[1]
+    adversaries: trained parameters [S, n]; returns: each policy's mean deterministic return against each on the
+    scoring episodes [S, n]; selection: the same on the selection episodes [S, n] (the scoring ones when the attack
+    has no separate set); strongest: [S] the index of each policy's strongest adversary (lowest selection return)."""
+
+    adversaries: ACParams
+    returns: jax.Array
+    selection: jax.Array
+    strongest: jax.Array
+
+    @property
+    def strongest_return(self) -> jax.Array:
+        """[S] each policy's return against its strongest adversary, on the scoring episodes."""
+        return jnp.take_along_axis(self.returns, self.strongest[:, None], axis=1)[:, 0]
+
+
+@functools.lru_cache(maxsize=16)
+def make_learned_attack(env: tasks.Env, budget: AttackBudget, score_episodes: int, select_episodes: int = 0) -> Any:
+    """The learned attack as one compiled program (memoized per env, budget and episode counts):
+    attack(policies [S], fresh adversaries [S, n], train keys [S, n], score keys [E], select keys [E'], α)
+    → `AttackResult`. Vmapped over policy seeds × adversary seeds; α and the episode keys are traced, so one program
+    serves every α of a sweep and every episode set. `select_episodes` = 0: the strongest is picked on the scoring
+    episodes themselves."""
+    train_one = make_attack(env, budget.ppo, budget.envs, budget.unroll, budget.iterations)
+
+    def per_policy(policy, fresh, keys, score_keys, select_keys, alpha):
+        trained, _ = jax.vmap(train_one, in_axes=(None, 0, 0, None))(policy, fresh, keys, alpha)
+        score = jax.vmap(lambda a: jnp.mean(attacked_returns(env, policy, a, score_keys, alpha)))(trained.params)
+        select = score if not select_episodes else jax.vmap(
+            lambda a: jnp.mean(attacked_returns(env, policy, a, select_keys, alpha)))(trained.params)
+        return trained.params, score, select
+
+    def attack(policies, fresh, keys, score_keys, select_keys, alpha) -> AttackResult:
+        params, score, select = jax.vmap(per_policy, in_axes=(0, 0, 0, None, None, None))(
+            policies, fresh, keys, score_keys, select_keys, alpha)
+        return AttackResult(adversaries=params, returns=score, selection=select,
+                            strongest=jnp.argmin(select, axis=1))
+
+    return jax.jit(attack)
+
+
+def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, key: jax.Array,
+                   score_keys: jax.Array, select_keys: jax.Array | None = None) -> AttackResult:
+    """Train `budget.seeds` fresh adversaries against each of the stacked frozen `policies` [S] at α and score them
+    (`make_learned_attack`); `key` roots the adversaries' streams (init and training, per policy seed i and adversary
+    seed j, by `jax.random.fold_in`). The one learned attack: evaluation, the latent figures and the videos use it."""
+    n_pol = jax.tree.leaves(policies)[0].shape[0]
+    k_init, k_train = prng.stream(key, "attack/init"), prng.stream(key, "attack/train")
+    fresh = stack([fresh_adversaries(jax.random.fold_in(k_init, i), budget.seeds, budget.ppo) for i in range(n_pol)])
+    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(k_train, i), budget.seeds))(jnp.arange(n_pol))
+    program = make_learned_attack(env, budget, int(score_keys.shape[0]),
+                                  0 if select_keys is None else int(select_keys.shape[0]))
+    sel = score_keys if select_keys is None else select_keys
+    return program(policies, fresh, keys, score_keys, sel, jnp.float32(alpha))

@@ -57,7 +57,7 @@ def main() -> None:
     for alpha in GRID:
         t1 = time.perf_counter()
         key = prng.stream(jax.random.PRNGKey(2026), f"calibrate/alpha={alpha:g}")
-        per_seed = np.asarray(attack.learned_attack(env, stack([prot]), alpha, budget, key, keys).returns[0])
+        per_seed = np.asarray(attack.learned_attack(env, stack([prot]), alpha, budget, key[None], keys).returns[0])
         rows.append({"alpha": alpha, "return_per_adv_seed": per_seed.tolist(), "strongest": float(per_seed.min()),
                      "drop": float(1 - per_seed.min() / base), "seconds": time.perf_counter() - t1})
         print(rows[-1], flush=True)

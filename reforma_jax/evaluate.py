@@ -6,7 +6,8 @@ drones, starts and disturbance noise are a function of --seed only (common rando
 - no disturbance; noise X/Y/Z (a^p[i] + N(0, 0.5²)); random X/Y/Z (a^p[i] ~ U(−1, 1));
 - a learned adversary at α ∈ {0.5, 1, 1.5} × α_train, and the paper's literal α ∈ {0.005, 0.01, 0.015} as extra
   rows: for every policy seed and α, --adv-seeds fresh adversaries are trained by the shared PPO core against the
-  frozen policy (--adv-iters PPO iterations × --adv-envs envs × 32 steps each), and the strongest counts.
+  frozen policy (--adv-iters PPO iterations × --adv-envs envs × 32 steps each); the strongest on a selection set
+  of --adv-select-episodes episodes of its own counts, scored on the common evaluation episodes.
 
 Output: per run and condition the mean normalized return per seed; per category (noise, random, learned) and
 overall the mean ± std across seeds; a markdown table in the paper's layout, a JSON file with every number and
@@ -20,7 +21,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import sys
 import time
 from collections.abc import Callable
@@ -33,11 +33,13 @@ import numpy as np
 
 from reforma_jax import checkpoint, prng, rundir, tasks
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
-from reforma_jax.policy import Policy, act_fn, load_policy
+from reforma_jax.policy import Policy, act_fn, fingerprint, load_policy
 from reforma_jax.rl import attack, rollout
 from reforma_jax.rl.attack import AttackBudget
 from reforma_jax.runlog import check_writable, write_json
-from reforma_jax.treeutil import stack
+from reforma_jax.store import Store, default_root
+from reforma_jax.tasks.oracle import episode_oracle
+from reforma_jax.treeutil import index, stack
 
 DEFAULT_BUDGET = AttackBudget()
 FIXED = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ")
@@ -59,14 +61,45 @@ def load_run(run_dir: str | Path) -> tuple[TrainConfig, Policy]:
 
 
 @functools.lru_cache(maxsize=16)
+def evaluation_env(task_cfg: tasks.TaskConfig, history_len: int) -> tasks.Env:
+    """The task as evaluated: α from each condition (not a training range) and the history the policy reads;
+    neither changes the episodes' draws (memoized: one env per task and history, so its programs are reused)."""
+    return tasks.Env(dataclasses.replace(task_cfg, alpha_range=(0.0, 0.0), alpha_norm=1.0, history_len=history_len))
+
+
+@functools.lru_cache(maxsize=16)
 def _programs(task_cfg: tasks.TaskConfig, history_len: int, episodes: int, seed: int):
     """The evaluation env, its common episodes and the jitted, seed-vmapped clean evaluation (memoized: every run of
     a table reuses them, and the disturbance is data, so no condition recompiles)."""
-    env = tasks.Env(dataclasses.replace(task_cfg, alpha_range=(0.0, 0.0), alpha_norm=1.0, history_len=history_len))
+    env = evaluation_env(task_cfg, history_len)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)  # common random numbers for every method
     clean = jax.jit(jax.vmap(lambda p, d: jnp.mean(rollout.episode_returns(env, act_fn(p), keys, d)),
                              in_axes=(0, None)))
     return env, keys, clean
+
+
+@functools.lru_cache(maxsize=16)
+def oracle_mean(task_cfg: tasks.TaskConfig, episodes: int, seed: int) -> float:
+    """The mean oracle return R* (tasks/oracle.py) of the common evaluation episodes: the oracle-relative return of
+    a policy is its mean return over these episodes divided by this (Σ R / Σ R*)."""
+    env = evaluation_env(task_cfg, 0)
+    return float(np.mean(episode_oracle(env, jax.random.split(jax.random.PRNGKey(seed), episodes))))
+
+
+def oracle_relative(summary: dict[str, Any], r_star: float) -> dict[str, Any]:
+    """`summarize`'s result with every per-seed value divided by the mean R* of the same episodes."""
+    def scale(entry: dict[str, Any]) -> dict[str, Any]:
+        v = np.asarray(entry["per_seed"]) / r_star
+        return {**entry, "per_seed": v.tolist(), "mean": float(v.mean()), "std": float(v.std())}
+
+    return {"conditions": {k: scale(e) for k, e in summary["conditions"].items()},
+            "categories": {k: scale(e) for k, e in summary["categories"].items()}}
+
+
+def selection_keys(seed: int, budget: AttackBudget) -> jax.Array:
+    """The episodes on which the strongest adversary is picked: a stream of their own, disjoint in draws from the
+    scoring episodes (DESIGN §8: the adversary is scored on episodes it was not selected on)."""
+    return jax.random.split(prng.stream(jax.random.PRNGKey(seed), "attack/selection"), budget.select_episodes)
 
 
 def seed_count(policies: Policy) -> int:
@@ -74,36 +107,70 @@ def seed_count(policies: Policy) -> int:
     return jax.tree.leaves(policies)[0].shape[0]
 
 
+def condition_units(env: tasks.Env, policies: Policy, *, episodes: int, seed: int, fixed: tuple[str, ...],
+                    learned: list[tuple[str, float]] | None, budget: AttackBudget) -> dict[str, list[dict[str, Any]]]:
+    """{condition: [the result-store key of each policy seed's unit]}: everything that determines a unit (the
+    policy's fingerprint, the evaluation env, the episodes, the condition, and for a learned one α and the budget)."""
+    prints = [fingerprint(index(policies, i)) for i in range(seed_count(policies))]
+    base = {"kind": "evaluation", "task": dataclasses.asdict(env.cfg), "episodes": episodes, "eval_seed": seed}
+    out = {name: [{**base, "policy": fp, "condition": name} for fp in prints] for name in fixed}
+    for name, alpha in learned or ():
+        out[name] = [{**base, "policy": fp, "condition": name, "alpha": alpha, "budget": budget.as_dict()}
+                     for fp in prints]
+    return out
+
+
+def pending_units(task_cfg: tasks.TaskConfig, policies: Policy, store: Store, **kw: Any) -> int:
+    """How many units of `evaluate_policies(task_cfg, policies, **kw)` are not in `store` yet (nothing computed)."""
+    env, _, _ = _programs(task_cfg, policies.history_len, kw["episodes"], kw["seed"])
+    dets = condition_units(env, policies, **kw)
+    return sum(store.get(d) is None for ds in dets.values() for d in ds)
+
+
 def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
                       fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
                       budget: AttackBudget = DEFAULT_BUDGET, log=print,
-                      out: dict[str, list[float]] | None = None,
-                      on_condition: Callable[[], None] | None = None) -> dict[str, list[float]]:
-    """{condition: mean normalized return per policy seed} for stacked `policies` [S].
+                      store: Store | None = None) -> dict[str, list[float]]:
+    """{condition: mean normalized return per policy seed} for stacked `policies` [S] (and, per learned condition,
+    '<name>:per_adversary': [S, n] each adversary seed's attacked return).
 
     The env is the task with α from each condition (not a training range) and the history the policy reads;
-    neither changes the episodes' draws, so every method sees the same drones, starts and noise. Results go into
-    `out` as each condition finishes (pass a dict to keep them if the evaluation is interrupted), and
-    `on_condition()` is called then (to write them to disk: a process killed while the GPU is busy never sees
-    its SIGTERM, so what is kept must already be saved). Conditions already in `out` are not evaluated again (a
-    resumed evaluation); the adversaries of a learned condition are a named stream of its name and `seed`, so a
-    condition's numbers do not depend on which others are evaluated with it."""
-    done = on_condition or (lambda: None)
+    neither changes the episodes' draws, so every method sees the same drones, starts and noise. Each policy seed ×
+    condition is a unit of the result store (`store`): found units are not computed again (a stopped evaluation
+    resumes), and a unit's adversaries are a named stream of the condition and the policy's fingerprint, so its
+    numbers do not depend on which other seeds or conditions are evaluated with it."""
+    store = store or Store(None)
     env, keys, clean = _programs(task_cfg, policies.history_len, episodes, seed)
-    out = {} if out is None else out
+    dets = condition_units(env, policies, episodes=episodes, seed=seed, fixed=fixed, learned=learned, budget=budget)
+    prints = [d["policy"] for d in dets[next(iter(dets))]] if dets else []
+    out: dict[str, list] = {}
+
+    def units(name: str, extra: dict[str, Any], compute: Callable[[Policy, list[int]], list[dict[str, Any]]]):
+        vals = [store.get(d) for d in dets[name]]
+        missing = [i for i, v in enumerate(vals) if v is None]
+        if missing:
+            sub = policies if len(missing) == len(prints) else index(policies, np.asarray(missing))
+            for i, v in zip(missing, compute(sub, missing), strict=True):
+                vals[i] = v
+                store.put(dets[name][i], v, {"devices": [d.device_kind for d in jax.devices()]})
+        return vals
+
     for name in fixed:
-        if name not in out:
-            out[name] = np.asarray(clean(policies, tasks.Disturbance.parse(name))).tolist()
-            done()
+        vals = units(name, {}, lambda sub, _, name=name: [
+            {"return": float(x)} for x in np.asarray(clean(sub, tasks.Disturbance.parse(name)))])
+        out[name] = [v["return"] for v in vals]
     for name, alpha in learned or ():
-        if name in out:
-            continue
         t0 = time.perf_counter()
-        res = attack.learned_attack(env, policies, alpha, budget, prng.stream(jax.random.PRNGKey(seed), name), keys)
-        per_adv = np.asarray(res.returns)
-        out[name] = np.asarray(res.strongest_return).tolist()  # the strongest adversary seed counts
-        out[name + ":per_adversary"] = per_adv.tolist()
-        done()
+
+        def attacked(sub: Policy, which: list[int], name=name, alpha=alpha) -> list[dict[str, Any]]:
+            roots = jnp.stack([prng.stream(jax.random.PRNGKey(seed), f"{name}/{prints[i]}") for i in which])
+            res = attack.learned_attack(env, sub, alpha, budget, roots, keys, selection_keys(seed, budget))
+            return [{"return": float(r), "per_adversary": np.asarray(a).tolist()}
+                    for r, a in zip(np.asarray(res.strongest_return), np.asarray(res.returns), strict=True)]
+
+        vals = units(name, {"alpha": alpha, "budget": budget.as_dict()}, attacked)
+        out[name] = [v["return"] for v in vals]  # the strongest adversary seed counts
+        out[name + ":per_adversary"] = [v["per_adversary"] for v in vals]
         log(f"  {name} (α = {alpha:g}): {np.mean(out[name]):.3f} ({time.perf_counter() - t0:.0f} s)")
     return out
 
@@ -131,16 +198,10 @@ def summarize(per_cond: dict[str, list[float]], learned_main: list[str]) -> dict
 
 def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int = 12345, task: str | None = None,
                   learned: bool = True, literal: bool = True, budget: AttackBudget = DEFAULT_BUDGET,
-                  alpha_train: float = ALPHA_TRAIN, log=print,
-                  previous: list[dict[str, Any]] = (),
-                  save: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
-    """Evaluate several runs (e.g. one per method) on the same episodes → the suite's result dict.
-
-    `previous`: earlier results of this function (e.g. an interrupted evaluation) made with the same episodes,
-    seed, α_train and budget; the conditions they hold for a run (matched by the run directory's name) are kept
-    and only the others are evaluated. `save(result so far)` is called after every condition, so a caller can keep
-    it on disk: it is marked interrupted, holds every condition finished or kept so far, and is a valid
-    `previous`. The final result is returned, not saved."""
+                  alpha_train: float = ALPHA_TRAIN, log=print, store: Store | None = None) -> dict[str, Any]:
+    """Evaluate several runs (e.g. one per method) on the same episodes → the suite's result dict. Every policy
+    seed × condition is a unit of `store`: a stopped evaluation (Ctrl-C, a kill, a job's time limit) keeps what it
+    finished, and the same call continues from there."""
     loaded = [(Path(d), *load_run(d)) for d in run_dirs]
     task_names = {task or c.task for _, c, _ in loaded}
     controllers = {c.controller for _, c, _ in loaded}
@@ -151,95 +212,25 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
     learned_main = [n for n, _ in conds[:len(LEARNED_MULTIPLES)]]
     out: dict[str, Any] = {"task": task_names.pop(), "controller": controllers.pop(), "episodes": episodes,
                            "eval_seed": seed, "alpha_train": alpha_train, "learned_alphas": dict(conds),
-                           "attack_budget": budget.as_dict(),
-                           "runs": []}
-    kept = previous_conditions(previous, out)
-    for d, _, p in loaded:  # before anything is saved: a kept entry of another seed count must not be written
-        n = seed_count(p)
-        if any(len(v) != n for v in kept.get(d.name, {}).values()):
-            raise ValueError(f"the earlier evaluation of {d.name} has another seed count than its {n}")
-    names = {Path(d).name for d, _, _ in loaded}
-    # where the kept conditions came from (an earlier part may itself have been resumed)
-    out["resumed_from"] = [rec for e in previous if any(Path(r["run_dir"]).name in names for r in e["runs"])
-                           for rec in (*e.get("resumed_from", []),
-                                       {"command": e.get("command"), "wall_s": e.get("wall_s"),
-                                        "devices": e.get("versions", {}).get("devices"),
-                                        "runs": sorted(Path(r["run_dir"]).name for r in e["runs"])})]
-    # α_train first, then the other multiples, then the paper's literal α: an interrupted run keeps the main rows
+                           "attack_budget": budget.as_dict(), "runs": []}
+    task_cfg0 = loaded[0][1].task_config() if task is None else tasks.task_config(task, controller=out["controller"])
+    r_star = oracle_mean(task_cfg0, episodes, seed) if task_cfg0.reward == "distance" else None
+    out["oracle_return_mean"] = r_star
+    rank = {n: i for i, n in enumerate([*FIXED, *(n for n, _ in conds)])}  # the table's order
+    # α_train first, then the other multiples, then the paper's literal α: a stopped run has the main rows first
     order = [conds[i] for i in (1, 0, 2) if i < len(conds)] + conds[3:]
-    rank = {n: i for i, n in enumerate([*FIXED, *(n for n, _ in conds)])}  # the table's order, not the run's
-
-    def record(run_dir: Path, cfg: TrainConfig, policies: Policy, per: dict[str, list[Any]], seconds: float,
-               complete: bool) -> dict[str, Any]:
-        ordered = dict(sorted(per.items(), key=lambda kv: (rank.get(kv[0].split(":")[0], len(rank)), kv[0])))
-        return {"run_dir": str(run_dir), "method": cfg.method, "seeds": seed_count(policies),
-                **summarize(ordered, learned_main),
-                "per_adversary": {k: v for k, v in ordered.items() if k.endswith(":per_adversary")},
-                "seconds": seconds, "complete": complete,
-                "kept_conditions": len([k for k in kept.get(run_dir.name, {}) if ":" not in k])}
-
-    def untouched(rest: list[tuple[Path, TrainConfig, Policy]]) -> list[dict[str, Any]]:
-        """Runs not evaluated (yet): what earlier results hold for them (complete if that is every condition)."""
-        return [record(d, c, p, dict(kept[d.name]), 0.0, set(rank) <= set(kept[d.name]))
-                for d, c, p in rest if kept.get(d.name)]
-
-    def snapshot(i: int, per: dict[str, list[Any]], t0: float) -> None:  # the result so far, kept ones included
-        if save is not None:
-            now = record(*loaded[i], per, time.perf_counter() - t0, False)
-            save(out | {"runs": [*out["runs"], now, *untouched(loaded[i + 1:])], "interrupted": True})
-
-    for i, (run_dir, cfg, policies) in enumerate(loaded):
+    for run_dir, cfg, policies in loaded:
         t0 = time.perf_counter()
         task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
-        n_seeds = seed_count(policies)
-        log(f"{run_dir}: {cfg.method}, {n_seeds} seed(s)")
-        per: dict[str, list[Any]] = dict(kept.get(run_dir.name, {}))
-        n_kept = len([k for k in per if ":" not in k])
-        if n_kept:
-            log(f"  resuming: {n_kept} condition(s) kept from an earlier evaluation")
-        try:
-            evaluate_policies(task_cfg, policies, episodes=episodes, seed=seed, learned=order, budget=budget,
-                              log=log, out=per, on_condition=functools.partial(snapshot, i, per, t0))
-        except KeyboardInterrupt:  # keep the conditions that finished; say so
-            out["interrupted"] = True
-            log(f"interrupted: {run_dir} keeps {len([k for k in per if ':' not in k])} condition(s)")
-        if per:
-            out["runs"].append(record(run_dir, cfg, policies, per, time.perf_counter() - t0,
-                                      not out.get("interrupted")))
-        if out.get("interrupted"):
-            out["runs"] += untouched(loaded[i + 1:])
-            break
-    return out
-
-
-def read_result(path: str | Path) -> dict[str, Any]:
-    """An earlier evaluation's JSON (ValueError naming the file if it is not one)."""
-    try:
-        res = json.loads(Path(path).read_text())
-        if not isinstance(res, dict) or not isinstance(res.get("runs"), list):
-            raise ValueError("no 'runs' list")
-        return res
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path} is not an evaluation result: {e}") from None
-
-
-SHARED_KEYS = ("task", "controller", "episodes", "eval_seed", "alpha_train", "attack_budget")
-
-
-def previous_conditions(earlier: list[dict[str, Any]], now: dict[str, Any]) -> dict[str, dict[str, list]]:
-    """{run directory name: {condition: per-seed values, '…:per_adversary': …}} from earlier results of
-    `evaluate_runs` (later ones win). ValueError unless each was made with the same task, episodes, evaluation
-    seed, α_train and attack budget as `now`: otherwise its numbers would not share common random numbers with the
-    new ones."""
-    out: dict[str, dict[str, list]] = {}
-    for e in earlier:
-        diff = [k for k in SHARED_KEYS if e.get(k) != now.get(k)]
-        if diff:
-            raise ValueError(f"an earlier evaluation differs in {diff} ({[e.get(k) for k in diff]} against "
-                             f"{[now.get(k) for k in diff]}); it cannot be resumed")
-        for r in e["runs"]:
-            cond = {k: c["per_seed"] for k, c in r["conditions"].items()} | dict(r.get("per_adversary", {}))
-            out.setdefault(Path(r["run_dir"]).name, {}).update(cond)
+        log(f"{run_dir}: {cfg.method}, {seed_count(policies)} seed(s)")
+        per = evaluate_policies(task_cfg, policies, episodes=episodes, seed=seed, learned=order, budget=budget,
+                                log=log, store=store)
+        ordered = dict(sorted(per.items(), key=lambda kv: (rank.get(kv[0].split(":")[0], len(rank)), kv[0])))
+        summary = summarize(ordered, learned_main)
+        out["runs"].append({"run_dir": str(run_dir), "method": cfg.method, "seeds": seed_count(policies), **summary,
+                            "oracle_relative": None if r_star is None else oracle_relative(summary, r_star),
+                            "per_adversary": {k: v for k, v in ordered.items() if k.endswith(":per_adversary")},
+                            "seconds": time.perf_counter() - t0})
     return out
 
 
@@ -302,8 +293,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--adv-seeds", type=int, default=AttackBudget.seeds)
     ap.add_argument("--adv-iters", type=int, default=AttackBudget.iterations)
     ap.add_argument("--adv-envs", type=int, default=AttackBudget.envs)
-    ap.add_argument("--resume", nargs="+", default=[], metavar="JSON",
-                    help="earlier --json output(s) of the same settings: keep their conditions, evaluate the rest")
+    ap.add_argument("--adv-select-episodes", type=int, default=AttackBudget.select_episodes,
+                    help="episodes (a set of their own) on which each policy's strongest adversary is picked")
+    ap.add_argument("--store", default=None, metavar="DIR",
+                    help="the result store: finished units are kept there and not computed again (default: "
+                         "$REFORMA_JAX_STORE or ~/.cache/reforma_jax/store)")
+    ap.add_argument("--no-store", action="store_true", help="keep nothing: compute every condition")
     ap.add_argument("--json", default=None, help="write every number to this file")
     ap.add_argument("--md", default=None, help="write the markdown table to this file")
     ap.add_argument("--png", default=None, help="write the bar chart to this file")
@@ -311,7 +306,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         ap.error(f"--episodes must be >= 1, got {args.episodes}")
     try:
-        budget = AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs)
+        budget = AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs,
+                              select_episodes=args.adv_select_episodes)
         if args.task is not None:
             tasks.task_config(args.task)
     except ValueError as e:
@@ -320,13 +316,16 @@ def main(argv: list[str] | None = None) -> int:
         for out in (args.json, args.md, args.png):
             if out:
                 check_writable(out)
-        previous = [read_result(f) for f in args.resume]
+        store = Store(None if args.no_store else (args.store or default_root()))
         res = evaluate_runs(args.run_dirs, episodes=args.episodes, seed=args.seed, task=args.task,
-                            learned=not args.no_learned, literal=not args.no_literal, budget=budget,
-                            previous=previous, save=(lambda r: write_json(args.json, r)) if args.json else None)
+                            learned=not args.no_learned, literal=not args.no_literal, budget=budget, store=store)
     except (checkpoint.CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished conditions are kept in {store.root}; the same command continues",
+              file=sys.stderr)
+        return 130
     table = markdown(res)
     print(table, flush=True)
     if args.json:

@@ -110,7 +110,7 @@ def fresh_adversary(task_cfg: tasks.TaskConfig, policy: pol.Policy, alpha: float
     budget = attack.AttackBudget(seeds=seeds, iterations=iterations, envs=envs, unroll=unroll, minibatches=minibatches)
     key = jax.random.PRNGKey(seed)
     keys = jax.random.split(prng.stream(key, "latent/attack-episodes"), episodes)
-    res = attack.learned_attack(env, stack([policy]), alpha, budget, key, keys)
+    res = attack.learned_attack(env, stack([policy]), alpha, budget, key[None], keys)
     return index(index(res.adversaries, 0), int(res.strongest[0])), np.asarray(res.returns[0]).tolist()
 
 
@@ -280,3 +280,33 @@ def latent_diagnostics(cfg: TrainConfig, run_dir: str | Path, episodes: int = 25
     vals = {k: np.asarray([r[k] for r in rows], dtype=float) for k in rows[0]}
     mean = {f"{k}_mean": float(np.nanmean(v)) if np.isfinite(v).any() else float("nan") for k, v in vals.items()}
     return {"per_seed": rows, **mean, "episodes": episodes, "warmup_steps": warmup}
+
+
+def title(res: dict[str, Any]) -> str:
+    """Fig. 4's title: the run, the staircase and who attacks."""
+    adv = res["adversary"]
+    who = (f"fresh adversary trained at α_train = {adv['alpha']:g}" if adv["kind"] == "fresh"
+           else "the run's strongest herd adversary")
+    run = f"{res['task']} / {res['method']}" + (f" ({res['controller']})" if res.get("controller") != "parity" else "")
+    return f"{run}: ẑ_t under an α staircase ({who})" + ("; dashed: z_t = μ(e_t, …)" if res.get("has_z") else "")
+
+
+def table(res: dict[str, Any]) -> str:
+    """What Fig. 4 shows, per level (markdown), after a line naming the run and the read-out's held-out quality."""
+    rz = res["readout_z_hat"]
+    lines = [f"{res['task']} / {res['method']} ({res['run_dir']}, seed {res['seed_index']}); adversary "
+             f"{res['adversary']['kind']}; {res['steps']} steps, α steps every {res['every']}; staircase returns "
+             f"{np.mean(res['stair_returns']):.3f} over {res['stair_episodes']} drones; read-out from ẑ on held-out "
+             f"calibration episodes: R² {rz['r2_heldout']:.2f}, Spearman {rz['spearman_heldout']:.2f}"
+             + (f"; from z: R² {res['readout_z']['r2_heldout']:.2f}" if res.get("has_z") else ""), "",
+             "| α | α / α_train | mean α̂ (ẑ) | mean α̂ (z) | ‖Δ mean ẑ‖ vs previous level | drones alive |",
+             "|---|---|---|---|---|---|"]
+    prev = None
+    for lv in res["per_level"]:
+        m = None if lv.get("mean_z_hat") is None else np.asarray(lv["mean_z_hat"])
+        d = "–" if prev is None or m is None else f"{np.linalg.norm(m - prev):.3f}"
+        az = f"{lv['alpha_hat_z']:.3f}" if "alpha_hat_z" in lv else "–"
+        lines.append(f"| {lv['alpha']:.3f} | {lv['alpha'] / res['alpha_train']:.2f} | {lv['alpha_hat_z_hat']:.3f} | "
+                     f"{az} | {d} | {lv['alive_episodes']} |")
+        prev = m if m is not None else prev
+    return "\n".join(lines) + "\n"

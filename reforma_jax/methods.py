@@ -6,7 +6,7 @@ sees (π(s_t, ā_{t−1}) or π(s_t, ā_{t−1}, z_t) with z_t from an encoder) 
 adaptation module ρ that replaces the privileged latent at deployment. `train.py` builds its programs from the
 record; the PPO core (rl/ppo.py, rl/rollout.py, rl/networks.py) knows none of this.
 
-Adding a method is one `register(Method(...))` call (tests/test_train.py registers a toy one).
+Adding a method is one `register(Method(...))` call (tests/test_methods.py registers a toy one).
 """
 
 from __future__ import annotations
@@ -94,6 +94,8 @@ register(Method("ppo", "PPO with the same physical randomization, no adversary")
 register(Method("rarl", "RARL: one adversary at fixed α_train", herd_size=1, worst_k=1, alpha=(1.0, 1.0)))
 register(Method("rolah", "ROLAH: a herd of 10, the worst 3 attack, fixed α_train", herd_size=10, worst_k="30%",
                 alpha=(1.0, 1.0)))
+register(Method("rolah-dr", "ROLAH-DR (ablation, DESIGN §7): REFORMA's herd and α ~ U[0, 1.2 α_train], no μ, no ρ",
+                herd_size=10, worst_k="30%", alpha=(0.0, 1.2)))
 register(Method("reforma", "REFORMA: ROLAH's herd, α ~ U[0, 1.2 α_train], factor encoder μ, then ρ(s, ā, a^p)",
                 herd_size=10, worst_k="30%", alpha=(0.0, 1.2), encoder=_factor_encoder, latent_dim=8,
                 adaptation="reforma"))

@@ -57,6 +57,21 @@ def act_fn(policy: Policy) -> rollout.Act:
     return lambda s: act(policy, s.obs, rollout.obs_window(s))
 
 
+def _arrays(policy: Policy) -> dict[str, Any]:
+    tree = {"actor": policy.params.actor, "obs_norm": policy.params.obs_norm}
+    if policy.rho is not None:
+        tree["rho"] = policy.rho
+    return jax.tree.map(np.asarray, serialization.to_state_dict(jax.device_get(tree)))
+
+
+def fingerprint(policy: Policy) -> str:
+    """SHA-256 of what makes a (single, unstacked) policy act: its deployable arrays, the actor's architecture and
+    ρ's variant and history. Two policies with one fingerprint act identically; results are stored under it."""
+    cfg = policy.params.cfg
+    how = json.dumps([list(cfg.actor_hidden), cfg.obs_clip, cfg.latent_dim, policy.variant, policy.history_len])
+    return hashlib.sha256(how.encode() + serialization.msgpack_serialize(_arrays(policy))).hexdigest()
+
+
 def export_policy(path: str | Path, policy: Policy, meta: dict[str, Any]) -> Path:
     """Write the deployable part of `policy` (actor, normalizer, ρ; not the critic or μ) and `meta` to one file
     (flax msgpack), atomically."""
@@ -69,11 +84,7 @@ def export_policy(path: str | Path, policy: Policy, meta: dict[str, Any]) -> Pat
             "history_len": policy.history_len,
             "network": {"actor_hidden": list(cfg.actor_hidden), "init_log_std": cfg.init_log_std,
                         "obs_clip": cfg.obs_clip, "obs_std_min": cfg.obs_std_min, "latent_dim": cfg.latent_dim}}
-    tree = {"actor": params.actor, "obs_norm": params.obs_norm}
-    if policy.rho is not None:
-        tree["rho"] = policy.rho
-    params_bytes = serialization.msgpack_serialize(jax.tree.map(np.asarray, serialization.to_state_dict(
-        jax.device_get(tree))))
+    params_bytes = serialization.msgpack_serialize(_arrays(policy))
     data = serialization.msgpack_serialize({"format": FORMAT, "meta": json.dumps(meta), "params": params_bytes,
                                             "sha256": hashlib.sha256(params_bytes).hexdigest()})
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -190,7 +190,7 @@ def train_adversary(env: tasks.Env, policy: Policy, alpha: float, budget: Attack
     """The strongest of `budget.seeds` fresh adversaries trained against the frozen `policy` at α (the one learned
     attack, `rl.attack.learned_attack`, picked on 16 episodes of the env) → its parameters."""
     keys = jax.random.split(prng.stream(jax.random.PRNGKey(seed), "render/attack-episodes"), 16)
-    res = attack.learned_attack(env, stack([policy]), alpha, budget, jax.random.PRNGKey(seed), keys)
+    res = attack.learned_attack(env, stack([policy]), alpha, budget, jax.random.PRNGKey(seed)[None], keys)
     return index(index(res.adversaries, 0), int(res.strongest[0]))
 
 

@@ -59,25 +59,29 @@ def check_writable(path: str | Path) -> None:
 
 
 class Interrupt:
-    """First Ctrl-C: finish the running chunk, checkpoint, exit. Second: abort at once."""
+    """First Ctrl-C (or SIGTERM, e.g. a job's time limit): finish the running chunk, checkpoint, exit. A second
+    Ctrl-C: abort at once."""
 
     def __init__(self):
         self.requested = False
 
     def __enter__(self):
-        self._old = signal.signal(signal.SIGINT, self._handle)
+        self._old = {s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)}
         return self
 
     def _handle(self, signum, frame):
         if self.requested:
-            signal.signal(signal.SIGINT, self._old)
+            for s, old in self._old.items():
+                signal.signal(s, old)
             raise KeyboardInterrupt
         self.requested = True
-        print("\nCtrl-C: finishing the current chunk, then saving a checkpoint (Ctrl-C again to abort).",
+        name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        print(f"\n{name}: finishing the current chunk, then saving a checkpoint (Ctrl-C again to abort).",
               file=sys.stderr, flush=True)
 
     def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self._old)
+        for s, old in self._old.items():
+            signal.signal(s, old)
 
 
 def progress(enabled: bool, total: int, initial: int, desc: str = "env steps/seed"):

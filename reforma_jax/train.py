@@ -300,10 +300,10 @@ def _callbacks(cfg: TrainConfig, name: str, evaluate: Any, opts: dict[str, Any])
 
 
 def _drive(cfg: TrainConfig, name: str, program: Trainer, carry: Any, files: Any, num_chunks: int, *,
-           max_chunks: int | None, eval_keys: jax.Array, t_start: float, opts: dict[str, Any]
-           ) -> tuple[Any, dict[str, Any]]:
-    """Run one phase's chunks from the carry's iteration to the end, or to a Ctrl-C (or `max_chunks`, for tests);
-    the callbacks log, evaluate, checkpoint and plot."""
+           max_chunks: int | None, eval_keys: jax.Array, t_start: float, opts: dict[str, Any],
+           deadline: float | None = None) -> tuple[Any, dict[str, Any]]:
+    """Run one phase's chunks from the carry's iteration to the end, or to a Ctrl-C / SIGTERM, the `deadline`
+    (a time.perf_counter() value) or `max_chunks` (for tests); the callbacks log, evaluate, checkpoint and plot."""
     compiled, eval_all, compile_s = _compiled(program, carry)
     done_iters = int(np.asarray(carry.iteration)[0])
     log = cb.PhaseLog(name=name, files=files, start_chunk=done_iters // cfg.iters_per_chunk, num_chunks=num_chunks,
@@ -325,8 +325,9 @@ def _drive(cfg: TrainConfig, name: str, program: Trainer, carry: Any, files: Any
             rows = _rows(cfg, log, c, m)
             log.rows += rows
             # max_chunks interrupts a phase only before its end; a Ctrl-C always stops (also before phase 2)
-            stop = intr.requested or (max_chunks is not None and c + 1 - log.start_chunk >= max_chunks
-                                      and c + 1 < num_chunks)
+            stop = intr.requested or (c + 1 < num_chunks and (
+                (max_chunks is not None and c + 1 - log.start_chunk >= max_chunks)
+                or (deadline is not None and time.perf_counter() >= deadline)))
             chunk = cb.Chunk(index=c + 1, carry=carry, metrics=m, rows=rows, seconds=dt, stop=stop)
             for f in callbacks:
                 f.chunk(log, chunk)
@@ -358,12 +359,13 @@ def eval_keys_for(cfg: TrainConfig) -> jax.Array:
 
 def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True,
         tensorboard: bool = False, max_chunks: int | None = None, devices: int | None = None,
-        progress_fn: Any = None) -> dict[str, Any]:
+        progress_fn: Any = None, deadline: float | None = None) -> dict[str, Any]:
     """Train (or continue) the run in `run_dir` through its method's phases; returns the summary. A resume continues
     whichever phase was running. `max_chunks` stops early (for tests: an interrupted run), checkpointing as a Ctrl-C
     would. `devices`: how many local devices share the work (default all; the result does not depend on it beyond
     float summation order, and a run may resume on another count). `progress_fn(phase, row)`: called with the last
-    metrics row of every chunk."""
+    metrics row of every chunk. `deadline` (a time.perf_counter() value): stop at the first chunk past it, with a
+    checkpoint, as a Ctrl-C would."""
     rd = rundir.RunDir(run_dir)
     mesh = shd.make_mesh(cfg, devices)  # validates the count and the divisibility rules before anything is written
     t_start = time.perf_counter()
@@ -379,7 +381,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     runlog.write_json(rd.config, cfg.to_dict())
     runlog.write_json(rd.versions, versions())
     writer = runlog.tb_writer(rd.path) if tensorboard else None
-    kw = dict(max_chunks=max_chunks, eval_keys=eval_keys_for(cfg), t_start=t_start,
+    kw = dict(max_chunks=max_chunks, eval_keys=eval_keys_for(cfg), t_start=t_start, deadline=deadline,
               opts={"writer": writer, "progress": progress, "progress_fn": progress_fn})
 
     trainer = make_train(cfg, mesh)

@@ -1,8 +1,11 @@
 """The evaluation suite (reforma_jax/evaluate.py): every row end to end on tiny policies, returns in [0, 1],
 common random numbers across methods, the table/JSON/PNG outputs, and clear errors for bad run dirs."""
 
+import dataclasses
 import json
-from pathlib import Path
+import signal
+import subprocess
+import sys
 
 import jax
 import numpy as np
@@ -13,8 +16,9 @@ from reforma_jax.config import build_config
 from reforma_jax.policy import Policy, export_policy
 from reforma_jax.rl import networks
 from reforma_jax.rundir import RunDir
+from reforma_jax.store import Store
 
-TINY_BUDGET = evaluate.AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2)
+TINY_BUDGET = evaluate.AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2, select_episodes=8)
 
 
 def _fake_run(path, method, key, task="hover", seeds=2):
@@ -90,113 +94,74 @@ def test_outputs_and_cli_errors(suite, tmp_path, capsys, monkeypatch):
     assert "it is a directory" in capsys.readouterr().err
 
 
-def test_resume_keeps_earlier_conditions_and_recomputes_the_rest_identically(suite):
-    """A stopped evaluation resumes: conditions of the earlier result are kept as they are (a sentinel proves they
-    are not re-run), the missing ones come out exactly as in an uninterrupted run (same episodes, same adversary
-    seeds), and an earlier result of other settings is refused."""
+def test_a_stopped_evaluation_resumes_exactly_from_the_store(suite, tmp_path):
+    """Each policy seed × condition is a unit of the result store: an evaluation stopped after its first learned
+    condition keeps what finished; the same call continues, computing only the rest (a sentinel written into a kept
+    unit proves it is not re-run), and gives the uninterrupted numbers."""
     root, res = suite
-    c = json.loads(json.dumps(res["runs"][2]))  # run "c"
-    c["conditions"]["none"]["per_seed"] = [0.123, 0.456]
-    for name in ("randomZ", "learned@0.015"):
-        del c["conditions"][name]
-    del c["per_adversary"]["learned@0.015:per_adversary"]
-    earlier = {**res, "runs": [c], "interrupted": True}
-    again = evaluate.evaluate_runs([root / "c"], episodes=8, budget=TINY_BUDGET, log=lambda *_: None,
-                                   previous=[earlier])
-    r = again["runs"][0]
-    assert r["kept_conditions"] == len(res["runs"][2]["conditions"]) - 2 and r["complete"]
-    assert [e["runs"] for e in again["resumed_from"]] == [["c"]]  # the provenance of the kept conditions
-    assert list(r["conditions"]) == list(res["runs"][2]["conditions"])  # the table's order
-    assert r["conditions"]["none"]["per_seed"] == [0.123, 0.456]
-    for name in ("randomZ", "learned@0.015"):
-        assert r["conditions"][name]["per_seed"] == res["runs"][2]["conditions"][name]["per_seed"], name
-    with pytest.raises(ValueError, match="episodes"):
-        evaluate.evaluate_runs([root / "c"], episodes=4, budget=TINY_BUDGET, log=lambda *_: None, previous=[earlier])
+    store = Store(tmp_path / "store")
 
-
-def test_saved_result_keeps_every_finished_condition_through_a_kill(suite):
-    """evaluate_runs(save=…), with which paper_tables.py rewrites its part after every condition: at any moment the
-    saved result holds every finished condition, also those an earlier result kept for a run not reached yet, so a
-    process killed while the GPU computes (no handler runs) loses only the condition it was on; resuming from the
-    last saved result gives the uninterrupted numbers."""
-    root, res = suite
-    c = json.loads(json.dumps(res["runs"][2]))  # run "c", partly evaluated earlier
-    for name in ("randomZ", "learned@0.015"):
-        del c["conditions"][name]
-    del c["per_adversary"]["learned@0.015:per_adversary"]
-    earlier = {**res, "runs": [c], "interrupted": True}
-    saved = []
-
-    def killed(msg):  # run "a" dies right after its first learned condition was saved
+    def stop(msg):
         if "learned1x (" in msg:
             raise KeyboardInterrupt
 
-    stopped = evaluate.evaluate_runs([root / "a", root / "c"], episodes=8, budget=TINY_BUDGET, log=killed,
-                                     previous=[earlier], save=lambda r: saved.append(json.loads(json.dumps(r))))
-    last = saved[-1]
-    assert last["interrupted"] and [Path(r["run_dir"]).name for r in last["runs"]] == ["a", "c"]
-    assert [r["conditions"] for r in stopped["runs"]] == [r["conditions"] for r in last["runs"]]  # = what it returns
-    assert not last["runs"][1]["complete"]  # "c" lacks two conditions
-    assert set(last["runs"][0]["conditions"]) == {*evaluate.FIXED, "learned1x"}
-    assert last["runs"][1]["conditions"] == c["conditions"]
-    again = evaluate.evaluate_runs([root / "a", root / "c"], episodes=8, budget=TINY_BUDGET, log=lambda *_: None,
-                                   previous=[last])
-    for got, want in zip(again["runs"], (res["runs"][0], res["runs"][2]), strict=True):
-        assert got["complete"] and list(got["conditions"]) == list(want["conditions"])
-        for name, v in want["conditions"].items():
-            assert got["conditions"][name]["per_seed"] == v["per_seed"], name
+    with pytest.raises(KeyboardInterrupt):
+        evaluate.evaluate_runs([root / "c"], episodes=8, budget=TINY_BUDGET, log=stop, store=store)
+    kept = store.units()
+    assert sorted({u["key"]["condition"] for u in kept}) == sorted({*evaluate.FIXED, "learned1x"})  # 2 seeds each
+    assert len(kept) == 2 * (len(evaluate.FIXED) + 1)
+    none0 = next(u for u in kept if u["key"]["condition"] == "none")
+    store.put(none0["key"], {"return": 0.123})  # a sentinel: the resumed evaluation must read it, not recompute
+    again = evaluate.evaluate_runs([root / "c"], episodes=8, budget=TINY_BUDGET, log=lambda *_: None,
+                                   store=Store(tmp_path / "store"))
+    (r,), want = again["runs"], res["runs"][2]
+    assert list(r["conditions"]) == list(want["conditions"])  # the table's order
+    assert 0.123 in r["conditions"]["none"]["per_seed"]
+    for name, v in want["conditions"].items():
+        if name != "none":
+            assert r["conditions"][name]["per_seed"] == v["per_seed"], name
+    assert r["per_adversary"] == want["per_adversary"]
 
 
-def test_condition_cache_keeps_finished_conditions_through_an_interrupt(suite, tmp_path, monkeypatch):
-    """experiments/common.condition_cache (what fig3_alpha_sweep.py and table4_herd.py resume from): an evaluation
-    stopped after its first learned condition keeps what finished on disk; the resumed one evaluates only the rest
-    (a sentinel proves the kept ones are not re-run) and equals an uninterrupted evaluation; the file says where
-    each condition was computed, and a cache of other settings is refused."""
-    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
-    import common
-
+def test_a_changed_setting_recomputes_only_what_it_changes(suite, tmp_path):
     root, _ = suite
-    cfg, pol = evaluate.load_run(root / "c")
-    kw = dict(episodes=8, budget=TINY_BUDGET, fixed=("none",), learned=[("learned1x", 0.4), ("learned0.5x", 0.2)])
-    path, key = tmp_path / "cache.json", {"run": "c", "episodes": 8}
-
-    on_disk = []
-
-    def stop(*_):  # after the first learned condition: what a SIGKILL (no handler runs) would leave on disk
-        on_disk.append(set(json.loads(path.read_text())["conditions"]))
-        raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt), common.condition_cache(path, key) as (per, save):
-        evaluate.evaluate_policies(cfg.task_config(), pol, log=stop, out=per, on_condition=save, **kw)
-    kept = json.loads(path.read_text())
-    assert set(kept["conditions"]) == on_disk[0] == {"none", "learned1x", "learned1x:per_adversary"}
-    kept["conditions"]["none"] = [0.5, 0.5]
-    path.write_text(json.dumps(kept))
-    with common.condition_cache(path, key) as (per, save):
-        evaluate.evaluate_policies(cfg.task_config(), pol, log=lambda *_: None, out=per, on_condition=save, **kw)
-    full = evaluate.evaluate_policies(cfg.task_config(), pol, log=lambda *_: None, **kw)
-    done = json.loads(path.read_text())
-    assert done["conditions"]["none"] == [0.5, 0.5]
-    for name in ("learned1x", "learned0.5x"):
-        assert done["conditions"][name] == full[name], name
-    assert [c["conditions"] for c in done["computed_on"]][1] == ["learned0.5x", "learned0.5x:per_adversary"]
-    assert common.cache_devices([path]) == [d.device_kind for d in jax.devices()]
-    with pytest.raises(SystemExit, match="other settings"), common.condition_cache(path, {**key, "episodes": 4}):
-        pass
+    kw = dict(episodes=8, log=lambda *_: None, literal=False)
+    first = Store(tmp_path / "store")
+    evaluate.evaluate_runs([root / "a"], budget=TINY_BUDGET, store=first, **kw)
+    assert first.hits == 0 and first.puts == 2 * (len(evaluate.FIXED) + 3)
+    same = Store(tmp_path / "store")  # a second identical call computes nothing
+    evaluate.evaluate_runs([root / "a"], budget=TINY_BUDGET, store=same, **kw)
+    assert same.puts == 0 and same.hits == first.puts
+    other = Store(tmp_path / "store")  # another attack budget: only the learned conditions are recomputed
+    evaluate.evaluate_runs([root / "a"], budget=dataclasses.replace(TINY_BUDGET, iterations=3), store=other, **kw)
+    assert other.hits == 2 * len(evaluate.FIXED) and other.puts == 2 * 3
+    # the same policies in another run directory are the same units (the key is the policy's fingerprint)
+    moved = Store(tmp_path / "store")
+    evaluate.evaluate_runs([root / "b"], budget=TINY_BUDGET, store=moved, **kw)
+    assert moved.puts == 0
 
 
-def test_significance_is_exact_without_ties(monkeypatch):
-    """paper_tables.significance: with 10 seeds per method and no ties the Mann–Whitney p is exact (complete
-    separation gives 2 / C(20, 10) = 1.1e-5, not the normal approximation's 1.8e-4); with ties it falls back to
-    the approximation instead of failing."""
-    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "experiments"))
-    import paper_tables
+KILLED_WRITER = """
+import os, signal, sys
+from reforma_jax import store as S
+st = S.Store(sys.argv[1])
+st.put({"unit": 1}, {"return": 0.5})
+real = os.replace
+def die(src, dst):  # the second unit's file is written, then the writer dies before it takes its place
+    os.kill(os.getpid(), signal.SIGKILL)
+os.replace = die
+st.put({"unit": 2}, {"return": 0.7, "pad": "x" * 100000})
+"""
 
-    def run(method, values):
-        return {"method": method, "conditions": {"none": {"per_seed": list(values)}}, "categories": {}}
 
-    (row,) = paper_tables.significance([run("ppo", np.arange(10) + 10.0), run("rarl", np.arange(10.0))])
-    assert (row["a"], row["b"], row["category"], row["seeds"]) == ("ppo", "rarl", "none", [10, 10])
-    assert row["mannwhitney_p"] == pytest.approx(2 / 184756) and row["diff"] == pytest.approx(10.0)
-    (tied,) = paper_tables.significance([run("ppo", [1.0] * 5 + [2.0] * 5), run("rarl", [1.0] * 5 + [1.5] * 5)])
-    assert 0.0 < tied["mannwhitney_p"] < 1.0
+def test_a_writer_killed_mid_write_leaves_the_store_readable(tmp_path):
+    p = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(tmp_path)], capture_output=True, timeout=120)
+    assert p.returncode == -signal.SIGKILL, p.stderr.decode()[-2000:]
+    assert list(tmp_path.glob("units/*/*.tmp"))  # the half-done unit is only a temporary file
+    st = Store(tmp_path)
+    assert st.get({"unit": 1}) == {"return": 0.5} and st.get({"unit": 2}) is None  # unit 2 is to be recomputed
+    assert [u["value"] for u in st.units()] == [{"return": 0.5}]
+    st.put({"unit": 2}, {"return": 0.7})
+    assert Store(tmp_path).get({"unit": 2}) == {"return": 0.7}
+    (next(tmp_path.glob("units/*/*.json"))).write_text('{"key": ')  # a damaged unit reads as missing
+    assert sum(Store(tmp_path).get({"unit": u}) is None for u in (1, 2)) == 1

@@ -132,7 +132,7 @@ def test_one_learned_attack_over_policy_and_adversary_seeds():
                                                   cfg.network)) for i in range(2)])
     budget = attack.AttackBudget(seeds=3, iterations=2, envs=16, unroll=8, minibatches=2)
     score, select = (jax.random.split(jax.random.PRNGKey(k), 8) for k in (1, 2))
-    res = attack.learned_attack(env, policies, 0.5, budget, jax.random.PRNGKey(3), score, select)
+    res = attack.learned_attack(env, policies, 0.5, budget, jax.random.split(jax.random.PRNGKey(3), 2), score, select)
     assert res.returns.shape == res.selection.shape == (2, 3) and res.strongest.shape == (2,)
     np.testing.assert_array_equal(np.asarray(res.strongest), np.argmin(np.asarray(res.selection), axis=1))
     np.testing.assert_array_equal(np.asarray(res.strongest_return),
@@ -140,6 +140,41 @@ def test_one_learned_attack_over_policy_and_adversary_seeds():
     assert not np.array_equal(np.asarray(res.returns), np.asarray(res.selection))  # two episode sets
     program = attack.make_learned_attack(env, budget, 8, 8)
     before = program._cache_size()
-    again = attack.learned_attack(env, policies, 0.9, budget, jax.random.PRNGKey(3), score, select)
+    again = attack.learned_attack(env, policies, 0.9, budget, jax.random.split(jax.random.PRNGKey(3), 2), score,
+                                   select)
     assert program._cache_size() == before  # α is data: no recompile
     assert not np.array_equal(np.asarray(again.returns), np.asarray(res.returns))
+
+
+def test_only_the_worst_k_update_and_the_worst_k_are_reselected():
+    """m = 4, k = 2, one iteration then a scoring: the two adversaries marked worst (set to 2 and 3 here, not the
+    initial 0 and 1) take a PPO update and the other two are untouched, bit for bit; the scoring then re-selects
+    the worst k as the k lowest protagonist returns of all m."""
+    cfg = build_config("tiny", {"method": "rolah", "herd_size": 4, "worst_k": 2, "iters_per_chunk": 1,
+                                "score_every": 1, "task.episode_s": 0.5})
+    tr = train.make_train(cfg)
+    carry = tr.init(jax.random.PRNGKey(0))
+    carry = carry.replace(worst=jnp.array([2, 3], jnp.int32))
+    kernel = lambda c: np.asarray(c.herd.params.actor["params"]["mlp"]["Dense_0"]["kernel"])  # noqa: E731
+    before = kernel(carry)
+    after_carry, m = jax.jit(tr.chunk)(carry)
+    after = kernel(after_carry)
+    np.testing.assert_array_equal(after[:2], before[:2])  # not attacking: no update
+    assert all(not np.array_equal(after[i], before[i]) for i in (2, 3))
+    scores = np.asarray(after_carry.scores)
+    assert len(set(scores.round(6))) > 1  # the re-selection is not decided by ties
+    np.testing.assert_array_equal(np.asarray(after_carry.worst), np.argsort(scores, kind="stable")[:2])
+    np.testing.assert_array_equal(np.asarray(m["worst"])[0], np.asarray(after_carry.worst))
+
+
+def test_the_budget_rule_of_a_convergence_curve():
+    """DESIGN §8: the smallest B whose last quarter (0.75 B → B) lowers the attacked return by less than 0.005, at
+    B and every later point. On the probe's curve (PPO hover, α = 0.6; DESIGN §8) the last quarter still lowers
+    the return by 0.011 at 10.5M and 0.009 at 13.1M: not converged by the rule; a looser tolerance picks those."""
+    steps = [2.6e6, 3.9e6, 5.2e6, 7.9e6, 10.5e6, 13.1e6]
+    probe = [0.564, 0.351, 0.278, 0.233, 0.222, 0.216]
+    assert attack.budget_from_curve(steps, probe) is None
+    assert attack.budget_from_curve(steps, probe, tolerance=0.01) == 13_100_000
+    assert attack.budget_from_curve(steps, probe, tolerance=0.012) == 10_500_000
+    flat = [0.5, 0.3, 0.3, 0.3, 0.3, 0.3]
+    assert attack.budget_from_curve(steps, flat) == 5_200_000  # 0.75 · 3.9M lies before the first point

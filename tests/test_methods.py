@@ -15,13 +15,15 @@ CORE = [Path(train.__file__).parent / "rl" / f for f in ("ppo.py", "rollout.py",
 
 
 def test_the_paper_methods_as_records():
-    assert methods.names()[:5] == ("ppo", "rarl", "rolah", "reforma", "reforma-n")
-    for name, (m, k, phases) in {"ppo": (0, 0, 1), "rarl": (1, 1, 1), "rolah": (10, 3, 1), "reforma": (10, 3, 2),
-                                 "reforma-n": (10, 3, 2)}.items():
+    assert methods.names()[:6] == ("ppo", "rarl", "rolah", "rolah-dr", "reforma", "reforma-n")
+    for name, (m, k, phases, latent) in {"ppo": (0, 0, 1, 0), "rarl": (1, 1, 1, 0), "rolah": (10, 3, 1, 0),
+                                         "rolah-dr": (10, 3, 1, 0), "reforma": (10, 3, 2, 8),
+                                         "reforma-n": (10, 3, 2, 8)}.items():
         cfg = build_config("tiny", {"method": name})
-        assert (cfg.herd_size, cfg.worst_k, len(cfg.spec.phases)) == (m, k, phases), name
-    alpha_range = {m: build_config("tiny", {"method": m}).task_config().alpha_range for m in ("reforma", "rolah")}
-    assert alpha_range["reforma"] == pytest.approx((0, 1.2 * ALPHA_TRAIN))
+        assert (cfg.herd_size, cfg.worst_k, len(cfg.spec.phases), cfg.spec.latent_dim) == (m, k, phases, latent), name
+    alpha_range = {m: build_config("tiny", {"method": m}).task_config().alpha_range
+                   for m in ("reforma", "rolah", "rolah-dr")}
+    assert alpha_range["reforma"] == alpha_range["rolah-dr"] == pytest.approx((0, 1.2 * ALPHA_TRAIN))
     assert alpha_range["rolah"] == pytest.approx((ALPHA_TRAIN,) * 2)
     with pytest.raises(ValueError, match="adaptation needs an encoder"):
         methods.Method("bad", "ρ without μ", herd_size=1, worst_k=1, alpha=(1, 1), adaptation="reforma")
@@ -31,7 +33,8 @@ def test_the_paper_methods_as_records():
 def test_the_ppo_core_imports_and_names_no_method(path):
     src = path.read_text()
     assert not re.search(r"import .*\b(rma|methods)\b|from reforma_jax(\.rl)? import .*\b(rma|methods)\b", src)
-    named = re.findall(r"\b(reforma(?:-n)?|rolah|rarl|μ|ρ)\b", src.replace("reforma_jax", ""), flags=re.IGNORECASE)
+    named = re.findall(r"\b(reforma(?:-n)?|rolah(?:-dr)?|rarl|μ|ρ)\b", src.replace("reforma_jax", ""),
+                       flags=re.IGNORECASE)
     assert not named, named
 
 

@@ -40,6 +40,6 @@ def test_wheel_holds_the_mjcf_and_flies_from_another_folder(tmp_path):
 
 
 def test_first_import_prints_no_third_party_noise():
-    p = subprocess.run([sys.executable, "-c", "import reforma_jax.tasks, reforma_jax.train"], capture_output=True,
-                       text=True, timeout=300)
+    code = "import reforma_jax.evaluate, reforma_jax.reproduce, reforma_jax.train"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0 and p.stdout == "" and "warp" not in p.stderr, (p.stdout, p.stderr)

@@ -220,3 +220,23 @@ def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
         assert np.isfinite(r["mse"]) and r["mse"] > 0 and r["z_var"] > 0, r
         assert all(np.isnan(r[k]) or -1 <= r[k] <= 1 for k in ("spearman", "spearman_privileged_z")), r
     assert lat["mse_mean"] == pytest.approx(np.mean([r["mse"] for r in lat["per_seed"]]))
+
+
+def test_phase2_acts_with_z_hat_from_rho():
+    """In phase 2 the acting policy reads ẑ = ρ(history), not the privileged z = μ(e_t, …): the same phase-2
+    chunk (the program a run compiles) from the same state, once with ρ as initialized and once with ρ's weights
+    scaled by 3, flies different trajectories. Were the policy acting with z, ρ could only change its own loss, and
+    the drones would fly the same."""
+    from reforma_jax import sharding as shd
+
+    cfg = _rf()
+    keys = train.seed_keys_for(cfg)
+    prog = train.make_adapt(cfg)
+    carry = prog.init_seeds(train.make_train(cfg).init_seeds(keys), keys)
+    louder = carry.replace(adapt=carry.adapt.replace(rho=jax.tree.map(lambda x: 3.0 * x, carry.adapt.rho)))
+    mesh = shd.single_device_mesh()
+    chunk, _, _ = train._compiled(prog, shd.place(mesh, carry))
+    fly = lambda c: np.asarray(chunk(shd.place(mesh, jax.tree.map(jnp.copy, c)))[0].env_state.data.qpos)  # noqa: E731
+    a, b, a_again = fly(carry), fly(louder), fly(carry)
+    np.testing.assert_array_equal(a, a_again)  # the program is deterministic: the difference below is ρ's
+    assert np.abs(a - b).max() > 1e-4

@@ -12,6 +12,7 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from reforma_jax import policy as pol
 from reforma_jax import prng, tasks
@@ -72,13 +73,15 @@ def attacked_returns(env: tasks.Env, policy: pol.Policy, adversary: ACParams, ke
 @dataclasses.dataclass(frozen=True)
 class AttackBudget:
     """The learned adversary's budget: `seeds` fresh adversaries per policy and α, each trained for `iterations` PPO
-    iterations of `envs` × `unroll` env steps; the strongest counts."""
+    iterations of `envs` × `unroll` env steps; the strongest on `select_episodes` episodes of its own (DESIGN §8:
+    never the scoring episodes) counts."""
 
     seeds: int = 3
     iterations: int = 60
     envs: int = 2048
     unroll: int = 32
     minibatches: int = 4
+    select_episodes: int = 256
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -131,9 +134,11 @@ def make_learned_attack(env: tasks.Env, budget: AttackBudget, score_episodes: in
 
     def per_policy(policy, fresh, keys, score_keys, select_keys, alpha):
         trained, _ = jax.vmap(train_one, in_axes=(None, 0, 0, None))(policy, fresh, keys, alpha)
-        score = jax.vmap(lambda a: jnp.mean(attacked_returns(env, policy, a, score_keys, alpha)))(trained.params)
-        select = score if not select_episodes else jax.vmap(
-            lambda a: jnp.mean(attacked_returns(env, policy, a, select_keys, alpha)))(trained.params)
+        # both episode sets in one rollout (one copy of the env step in the program, not two)
+        both = score_keys if not select_episodes else jnp.concatenate([score_keys, select_keys])
+        ret = jax.vmap(lambda a: attacked_returns(env, policy, a, both, alpha))(trained.params)  # [n, E + E']
+        score = jnp.mean(ret[:, :score_episodes], axis=1)
+        select = score if not select_episodes else jnp.mean(ret[:, score_episodes:], axis=1)
         return trained.params, score, select
 
     def attack(policies, fresh, keys, score_keys, select_keys, alpha) -> AttackResult:
@@ -145,16 +150,31 @@ def make_learned_attack(env: tasks.Env, budget: AttackBudget, score_episodes: in
     return jax.jit(attack)
 
 
-def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, key: jax.Array,
+def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, keys: jax.Array,
                    score_keys: jax.Array, select_keys: jax.Array | None = None) -> AttackResult:
     """Train `budget.seeds` fresh adversaries against each of the stacked frozen `policies` [S] at α and score them
-    (`make_learned_attack`); `key` roots the adversaries' streams (init and training, per policy seed i and adversary
-    seed j, by `jax.random.fold_in`). The one learned attack: evaluation, the latent figures and the videos use it."""
-    n_pol = jax.tree.leaves(policies)[0].shape[0]
-    k_init, k_train = prng.stream(key, "attack/init"), prng.stream(key, "attack/train")
-    fresh = stack([fresh_adversaries(jax.random.fold_in(k_init, i), budget.seeds, budget.ppo) for i in range(n_pol)])
-    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(k_train, i), budget.seeds))(jnp.arange(n_pol))
+    (`make_learned_attack`); `keys` [S] root each policy's adversaries (their init and training streams), so a
+    policy's result does not depend on which others are attacked with it. The one learned attack: evaluation, the
+    latent figures, the calibration and the videos use it."""
+    k_init = [prng.stream(k, "attack/init") for k in keys]
+    fresh = stack([fresh_adversaries(k, budget.seeds, budget.ppo) for k in k_init])
+    keys = jax.vmap(lambda k: jax.random.split(prng.stream(k, "attack/train"), budget.seeds))(keys)
     program = make_learned_attack(env, budget, int(score_keys.shape[0]),
                                   0 if select_keys is None else int(select_keys.shape[0]))
     sel = score_keys if select_keys is None else select_keys
     return program(policies, fresh, keys, score_keys, sel, jnp.float32(alpha))
+
+
+def budget_from_curve(steps: list[int], ret: np.ndarray, tolerance: float = 0.005) -> int | None:
+    """DESIGN §8's rule: the smallest B of `steps` such that ret(0.75 B) − ret(B) < tolerance at B and at every later
+    point (ret is interpolated linearly at 0.75 B; before the first point it is not defined). None if no point
+    qualifies: the curve has not converged within the steps trained."""
+    steps_a, ret = np.asarray(steps, np.float64), np.asarray(ret, np.float64)
+    ok = []
+    for b, r in zip(steps_a, ret, strict=True):
+        q = 0.75 * b
+        ok.append(q >= steps_a[0] and np.interp(q, steps_a, ret) - r < tolerance)
+    for i in range(len(ok)):
+        if all(ok[i:]):
+            return int(steps_a[i])
+    return None

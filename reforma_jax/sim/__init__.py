@@ -1,19 +1,1 @@
 """The simulator: CF2X constants and Table I (params.py), the controller (control.py), the MJX model (quadrotor.py)."""
-
-import contextlib
-import io
-import sys
-
-
-def _import_mjx_quietly() -> None:
-    """mujoco-mjx ≥ 4.2 prints "Failed to import warp: …" (and the same for mujoco_warp) on import when the optional
-    warp package is absent; we never use warp. Drop those lines and pass everything else through."""
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        from mujoco import mjx  # noqa: F401
-    for line in buf.getvalue().splitlines(keepends=True):
-        if not line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
-            sys.stdout.write(line)
-
-
-_import_mjx_quietly()

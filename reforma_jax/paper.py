@@ -1,0 +1,309 @@
+"""The paper's numbers and the tables we set beside them: Tables II–III (values as printed in the paper), the
+tests across seeds, and the table files (markdown, JSON, PNG) that `reproduce` writes."""
+
+from __future__ import annotations
+
+from itertools import combinations
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from reforma_jax import evaluate, methods
+from reforma_jax.runlog import write_json
+
+# The paper's Tables II and III (conditions named as in reforma_jax.evaluate; learned rows at its literal α).
+ROWS = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ", "learned@0.005", "learned@0.01",
+        "learned@0.015", "noise", "random", "learned", "overall")
+PAPER_COLUMNS = ("ppo", "rarl", "rolah", "reforma")
+_PAPER = {
+    "hover": ((0.90, 0.85, 0.86, 0.88), (0.74, 0.75, 0.79, 0.77), (0.75, 0.75, 0.80, 0.82), (0.70, 0.76, 0.80, 0.78),
+              (0.77, 0.78, 0.80, 0.77), (0.75, 0.77, 0.75, 0.81), (0.26, 0.43, 0.59, 0.65), (0.20, 0.36, 0.47, 0.52),
+              (0.19, 0.30, 0.38, 0.51), (0.17, 0.24, 0.34, 0.45), (0.73, 0.75, 0.80, 0.79), (0.59, 0.66, 0.72, 0.74),
+              (0.19, 0.30, 0.40, 0.49), (0.54, 0.60, 0.66, 0.70)),
+    "gate": ((0.87, 0.88, 0.90, 0.88), (0.79, 0.81, 0.89, 0.86), (0.78, 0.88, 0.84, 0.84), (0.66, 0.50, 0.78, 0.75),
+             (0.25, 0.71, 0.88, 0.83), (0.71, 0.82, 0.87, 0.82), (0.27, 0.39, 0.36, 0.45), (0.23, 0.27, 0.41, 0.50),
+             (0.18, 0.20, 0.34, 0.41), (0.11, 0.15, 0.12, 0.25), (0.74, 0.73, 0.84, 0.82), (0.39, 0.64, 0.70, 0.70),
+             (0.17, 0.21, 0.29, 0.39), (0.49, 0.56, 0.64, 0.66)),
+}
+SIGNIFICANCE = ("none", "noise", "random", "learned", "overall")
+
+
+def paper_values(task: str) -> dict[str, dict[str, float]]:
+    """{method: {row: value}} of the paper's table for `task` (no REFORMA-n column in the paper)."""
+    return {m: {r: vals[j] for r, vals in zip(ROWS, _PAPER[task], strict=True)} for j, m in enumerate(PAPER_COLUMNS)}
+
+
+def table_name(task: str, controller: str) -> str:
+    """table2_hover, table3_gate, with a _cascade suffix for the cascade controller."""
+    return f"table{2 if task == 'hover' else 3}_{task}" + ("" if controller == "parity" else f"_{controller}")
+
+
+def significance(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per pair of methods and category: Welch's t-test and the Mann–Whitney U test across seeds (two-sided)."""
+    from scipy import stats
+
+    by = {r["method"]: r for r in runs}
+    out = []
+    for a, b in combinations([m for m in methods.names() if m in by], 2):
+        for cat in SIGNIFICANCE:
+            src = "conditions" if cat == "none" else "categories"
+            if cat not in by[a][src] or cat not in by[b][src]:
+                continue
+            x, y = np.asarray(by[a][src][cat]["per_seed"]), np.asarray(by[b][src][cat]["per_seed"])
+            t = stats.ttest_ind(x, y, equal_var=False)
+            # exact without ties (scipy's default switches to the normal approximation above 8 seeds, whose
+            # smallest p at 10 × 10 is 1.8e-4 instead of the exact 1.1e-5)
+            exact = len(np.unique(np.concatenate([x, y]))) == len(x) + len(y)
+            u = stats.mannwhitneyu(x, y, alternative="two-sided", method="exact" if exact else "asymptotic")
+            out.append({"a": a, "b": b, "category": cat, "mean_a": float(x.mean()), "mean_b": float(y.mean()),
+                        "diff": float(x.mean() - y.mean()), "welch_p": float(t.pvalue),
+                        "mannwhitney_p": float(u.pvalue), "seeds": [len(x), len(y)]})
+    return out
+
+
+def significance_md(rows: list[dict[str, Any]]) -> str:
+    lines = ["**Secondary**: every pair of methods and category (two-sided; Welch's t-test / Mann–Whitney U; not "
+             "corrected for multiple comparisons):", "", "| a | b | category | mean a | mean b | a − b | Welch p | "
+             "MWU p |", "|---|---|---|---|---|---|---|---|"]
+    for s in rows:
+        lines.append(f"| {s['a']} | {s['b']} | {s['category']} | {s['mean_a']:.3f} | {s['mean_b']:.3f} | "
+                     f"{s['diff']:+.3f} | {s['welch_p']:.2g} | {s['mannwhitney_p']:.2g} |")
+    return "\n".join(lines) + "\n"
+
+
+# --- the statistics of DESIGN §8: a declared primary family, the paired ablation, per-α drops -------------------------
+PRIMARY_METHOD = "reforma"
+PRIMARY_OTHERS = ("ppo", "rarl", "rolah", "rolah-dr")  # REFORMA vs each, on the learned category
+PAIRED = ("reforma", "reforma-n")  # same seeds, same phase-1 program: they differ only in ρ's input
+
+
+def holm(pvalues: list[float]) -> list[float]:
+    """Holm–Bonferroni adjusted p-values in the input order: the i-th smallest p times (n − i), made monotone
+    (step-down) and capped at 1. Rejecting where the adjusted p < level controls the family-wise error rate."""
+    p = np.asarray(pvalues, np.float64)
+    order = np.argsort(p, kind="stable")
+    adj = np.minimum(1.0, np.maximum.accumulate(p[order] * (len(p) - np.arange(len(p)))))
+    out = np.empty_like(adj)
+    out[order] = adj
+    return out.tolist()
+
+
+def _per_seed(run: dict[str, Any], name: str) -> np.ndarray | None:
+    for src in ("categories", "conditions"):
+        if name in run.get(src, {}):
+            return np.asarray(run[src][name]["per_seed"], np.float64)
+    return None
+
+
+def primary_family(runs: list[dict[str, Any]], category: str = "learned") -> list[dict[str, Any]]:
+    """REFORMA vs each of PPO, RARL, ROLAH and ROLAH-DR on `category` (DESIGN §8, declared before reading): Welch's
+    t-test across seeds, Holm-corrected over the comparisons present."""
+    from scipy import stats
+
+    by = {r["method"]: r for r in runs}
+    if PRIMARY_METHOD not in by or _per_seed(by[PRIMARY_METHOD], category) is None:
+        return []
+    x = _per_seed(by[PRIMARY_METHOD], category)
+    rows = []
+    for b in (m for m in PRIMARY_OTHERS if m in by and _per_seed(by[m], category) is not None):
+        y = _per_seed(by[b], category)
+        rows.append({"a": PRIMARY_METHOD, "b": b, "category": category, "mean_a": float(x.mean()),
+                     "mean_b": float(y.mean()), "diff": float(x.mean() - y.mean()), "seeds": [len(x), len(y)],
+                     "welch_p": float(stats.ttest_ind(x, y, equal_var=False).pvalue)})
+    for r, h in zip(rows, holm([r["welch_p"] for r in rows]), strict=True):
+        r["holm_p"] = h
+    return rows
+
+
+def paired_ablation(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """REFORMA vs REFORMA-n per category: a paired t-test over seeds (seed i of both shares its phase 1)."""
+    from scipy import stats
+
+    by = {r["method"]: r for r in runs}
+    a, b = PAIRED
+    if a not in by or b not in by:
+        return []
+    rows = []
+    for cat in SIGNIFICANCE:
+        x, y = _per_seed(by[a], cat), _per_seed(by[b], cat)
+        if x is None or y is None or len(x) != len(y):
+            continue
+        p = float(stats.ttest_rel(x, y).pvalue) if len(x) > 1 and np.ptp(x - y) > 0 else float("nan")
+        rows.append({"a": a, "b": b, "category": cat, "mean_a": float(x.mean()), "mean_b": float(y.mean()),
+                     "diff": float((x - y).mean()), "diff_std": float((x - y).std()), "paired_p": p,
+                     "seeds": len(x)})
+    return rows
+
+
+def alpha_drops(runs: list[dict[str, Any]], learned_alphas: dict[str, float]) -> list[dict[str, Any]]:
+    """Per method and learned condition: the attacked return, the drop from the undisturbed return of the same
+    seeds (mean ± std across seeds, paired t-test of drop ≠ 0), and the spread across adversary seeds (mean over
+    policy seeds of the std across a seed's fresh adversaries) beside the spread across policy seeds."""
+    from scipy import stats
+
+    rows = []
+    for r in runs:
+        none = _per_seed(r, "none")
+        for name, alpha in learned_alphas.items():
+            att = _per_seed(r, name)
+            if none is None or att is None:
+                continue
+            drop = none - att
+            p = float(stats.ttest_rel(none, att).pvalue) if len(drop) > 1 and np.ptp(drop) > 0 else float("nan")
+            adv = r.get("per_adversary", {}).get(f"{name}:per_adversary")
+            rows.append({"method": r["method"], "condition": name, "alpha": alpha, "attacked": float(att.mean()),
+                         "attacked_std_across_seeds": float(att.std()), "drop": float(drop.mean()),
+                         "drop_std": float(drop.std()), "drop_p": p,
+                         "adversary_spread": None if adv is None else float(np.mean(np.std(adv, axis=1)))})
+    return rows
+
+
+def statistics(res: dict[str, Any]) -> dict[str, Any]:
+    """Every test of a Tables II–III result: the primary family, the paired ablation, per-α drops, every pair."""
+    return {"primary": primary_family(res["runs"]), "paired": paired_ablation(res["runs"]),
+            "alpha_drops": alpha_drops(res["runs"], res["learned_alphas"]), "pairs": significance(res["runs"])}
+
+
+def statistics_md(st: dict[str, Any]) -> str:
+    def p(x: float) -> str:
+        return "–" if x is None or not np.isfinite(x) else f"{x:.2g}"
+
+    lines = ["**Primary family** (declared before reading, DESIGN §8): REFORMA vs each of PPO, RARL, ROLAH and "
+             "ROLAH-DR on the learned category; Welch's t-test across seeds, Holm-corrected over the family.", "",
+             "| a | b | mean a | mean b | a − b | Welch p | Holm p |", "|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['a']} | {r['b']} | {r['mean_a']:.3f} | {r['mean_b']:.3f} | {r['diff']:+.3f} | "
+              f"{p(r['welch_p'])} | {p(r['holm_p'])} |" for r in st["primary"]]
+    if st["paired"]:
+        lines += ["", "**REFORMA vs REFORMA-n** (paired t-test over seeds: seed i of both shares its phase 1, the "
+                  "same seeds and program, so the pair differs only in ρ's input):", "",
+                  "| category | REFORMA | REFORMA-n | paired difference | paired p |", "|---|---|---|---|---|"]
+        lines += [f"| {r['category']} | {r['mean_a']:.3f} | {r['mean_b']:.3f} | {r['diff']:+.3f} ± "
+                  f"{r['diff_std']:.3f} | {p(r['paired_p'])} |" for r in st["paired"]]
+    if st["alpha_drops"]:
+        lines += ["", "**Secondary**: per α, the attacked return and the drop from the undisturbed return of the same "
+                  "seeds (paired t-test of the drop), with the spread across adversary seeds beside the spread "
+                  "across policy seeds:", "",
+                  "| method | condition | α | attacked (± std across seeds) | drop | drop p | std across adversary "
+                  "seeds |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {r['method']} | {r['condition']} | {r['alpha']:g} | {r['attacked']:.3f} ± "
+                  f"{r['attacked_std_across_seeds']:.3f} | {r['drop']:+.3f} ± {r['drop_std']:.3f} | {p(r['drop_p'])} | "
+                  + ("–" if r["adversary_spread"] is None else f"{r['adversary_spread']:.3f}") + " |"
+                  for r in st["alpha_drops"]]
+    return "\n".join(lines) + "\n\n" + significance_md(st["pairs"])
+
+
+def write_table(res: dict[str, Any], out: Path, header: str) -> dict[str, Any]:
+    """Tables II/III from an `evaluate.evaluate_runs` result: `<name>.json|md|png` in `out`, with the paper's values,
+    the oracle-relative returns and the statistics. Returns the result with those added."""
+    name = table_name(res["task"], res["controller"])
+    res = {**res, "statistics": statistics(res), "paper": paper_values(res["task"])}
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / f"{name}.json", res)
+    text = f"# {name}\n\n{header}\n\n" + evaluate.markdown(res, paper_values(res["task"])) + "\n"
+    if res.get("oracle_return_mean"):
+        rel = {**res, "runs": [{**r, **r["oracle_relative"]} for r in res["runs"] if r.get("oracle_relative")]}
+        text += (f"Oracle-relative return Σ R / Σ R* (R*: an ideal straight flight of each episode's drone at its "
+                 f"speed limit; mean R* of these episodes {res['oracle_return_mean']:.3f}):\n\n"
+                 + evaluate.markdown(rel) + "\n")
+    (out / f"{name}.md").write_text(text + statistics_md(res["statistics"]))
+    evaluate.plot_bars(res, out / f"{name}.png")
+    return res
+
+
+# --- Table IV: ROLAH's herd size m × worst-k on hover ---------------------------------------------------------------
+# The paper's Table IV: (m, k) → (no disturbance, noiseX, learned at its α_train = 0.01).
+TABLE4_PAPER = {(5, "10%"): (0.71, 0.59, 0.23), (5, "30%"): (0.73, 0.64, 0.21), (5, "50%"): (0.72, 0.57, 0.18),
+                (10, "10%"): (0.74, 0.61, 0.27), (10, "30%"): (0.86, 0.79, 0.38), (10, "50%"): (0.81, 0.74, 0.33),
+                (20, "10%"): (0.75, 0.54, 0.24), (20, "30%"): (0.80, 0.69, 0.35), (20, "50%"): (0.79, 0.68, 0.31)}
+TABLE4_CONDITIONS = ("none", "noiseX", "learned1x")
+_TABLE4_LABELS = {"none": "no disturbance", "noiseX": "noiseX", "learned1x": "learned α_train"}
+
+
+def _command(res: dict[str, Any]) -> str:
+    return res.get("command") or res.get("provenance", {}).get("command", "")
+
+
+def _devices(res: dict[str, Any]) -> str:
+    v = res.get("versions") or res.get("provenance", {}).get("versions", {})
+    return ", ".join(res.get("evaluated_on") or v.get("devices", [])[:1])
+
+
+def table4_header(res: dict[str, Any]) -> str:
+    s, b = res["settings"], res["settings"]["attack_budget"]
+    return (f"# Table IV: ROLAH herd size and worst-k (hover)\n\n`{_command(res)}`; evaluated on {_devices(res)}; "
+            f"{s['seeds']} seeds per configuration, {s['steps']:,} env steps per seed ({s['preset']} preset, "
+            f"{s['controller']}); {s['episodes']} evaluation episodes (the same for every configuration); learned "
+            f"adversary at α_train = {s['alpha_train']}: strongest of {b['seeds']} fresh seeds, "
+            f"{b['env_steps_per_adversary']:,} env steps each. Cells: mean ± std across seeds; (paper) = the paper's "
+            "Table IV, its learned column at its α_train = 0.01.\n\n")
+
+
+def table4_md(res: dict[str, Any]) -> str:
+    """A row per (m, k): ours (mean ± std across seeds) and the paper's value per condition."""
+    pap = {(q["herd_size"], q["worst_k"]): q for q in res.get("paper", [])}
+    head = ["m", "k", *_TABLE4_LABELS.values(), *[f"{v} (paper)" for v in _TABLE4_LABELS.values()]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in sorted(res["configs"], key=lambda c: (c["herd_size"], c["k"])):
+        q = pap.get((c["herd_size"], c["worst_k"]), {})
+        cells = [str(c["herd_size"]), f"{c['worst_k']} → {c['k']}"]
+        cells += [f"{c['conditions'][n]['mean']:.3f} ± {c['conditions'][n]['std']:.3f}" for n in TABLE4_CONDITIONS]
+        cells += [f"{q[n]:.2f}" if n in q else "–" for n in TABLE4_CONDITIONS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --- Fig. 3: REFORMA vs REFORMA-n across α ---------------------------------------------------------------------------
+def fig3_header(res: dict[str, Any]) -> str:
+    s, b = res["settings"], res["settings"]["attack_budget"]
+    return (f"# Fig. 3: REFORMA vs REFORMA-n across α\n\n`{_command(res)}`; evaluated on {_devices(res)}; "
+            f"{s['episodes']} evaluation episodes per seed (the same for every method); learned adversary at each α: "
+            f"strongest of {b['seeds']} fresh seeds, {b['env_steps_per_adversary']:,} env steps each; α = 0 is the "
+            f"undisturbed return. Training range of α: [0, {s['train_range'][1]:g}] (α_train = {s['alpha_train']})."
+            " Cells: mean ± std across seeds.\n\n")
+
+
+def fig3_md(res: dict[str, Any]) -> str:
+    """A table per task: α, α / α_train, mean ± std per method and (for two methods) their difference."""
+    lines = []
+    s = res["settings"]
+    for task, entry in res["tasks"].items():
+        ms = list(entry["runs"])
+        head = ["α", "α / α_train", *ms] + (["difference"] if len(ms) == 2 else [])
+        lines += [f"**{task}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for i, a in enumerate(s["alphas"]):
+            cells = [f"{a:g}", f"{a / s['alpha_train']:.2f}"]
+            cells += [f"{entry['runs'][m]['mean'][i]:.3f} ± {entry['runs'][m]['std'][i]:.3f}" for m in ms]
+            if len(ms) == 2:
+                cells.append(f"{entry['runs'][ms[0]]['mean'][i] - entry['runs'][ms[1]]['mean'][i]:+.3f}")
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_fig3(res: dict[str, Any], path: str | Path) -> None:
+    """A panel per task: mean normalized return across seeds (± std) against α, a line per method; the shaded band
+    is the training range of α."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = res["settings"]
+    n = len(res["tasks"])
+    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4), squeeze=False)
+    for ax, (task, entry) in zip(axes[0], res["tasks"].items(), strict=True):
+        for j, (m, r) in enumerate(entry["runs"].items()):
+            ax.errorbar(s["alphas"], r["mean"], yerr=r["std"], marker="o", capsize=3, color=f"C{j}",
+                        label=f"{m.upper()} ({r['seeds']} seeds)")
+        ax.axvspan(*s["train_range"], color="gray", alpha=0.12, label="training range of α")
+        ax.axvline(s["alpha_train"], color="gray", lw=0.8, ls=":", label=f"α_train = {s['alpha_train']:g}")
+        ax.set_xlabel("α (learned adversary)")
+        ax.set_ylabel("normalized return")
+        ax.set_title(task)
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

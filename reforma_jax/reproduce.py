@@ -1,0 +1,593 @@
+"""The whole paper with one command: `python -m reforma_jax.reproduce --out DIR`.
+
+A plan of stages over one result store in DIR (`reforma_jax.store`):
+
+  train     every method × task × controller, the seeds vmapped in one program per run (DIR/runs/)
+  evaluate  Tables II–III's 13 conditions on every run; a unit is one policy seed × condition
+  tables    Tables II–III (DIR/tables/table2_hover*.md|json|png, table3_gate*…) beside the paper's values
+  table4    ROLAH's herd size m × worst-k grid on hover: no disturbance, noiseX, learned α_train
+  fig3      REFORMA vs REFORMA-n across α from 0 to 1.5 α_train (beyond the training range), both tasks
+  fig4      the 8 components of ẑ_t over a long gate episode in which α steps up every `every` steps
+  report    DIR/report.md: every table and figure, the paper's numbers beside ours, and each stage's time
+
+Every finished unit (a trained run, a policy seed × condition, a figure's data) is kept atomically under a key of
+everything that determines it, so a stopped command (Ctrl-C, SIGTERM, `--time-limit`) continues where it was when
+run again, and a changed setting recomputes only what it touches. `--dry-run` prints the plan with each stage's
+estimated device time (from measured rates, or from DIR/timings.json once units have run there).
+
+    python -m reforma_jax.reproduce --out paper                 # the paper, GPU preset: 10 seeds, both controllers
+    python -m reforma_jax.reproduce --out paper --only table2 --controllers parity
+    python -m reforma_jax.reproduce --out /tmp/tiny --preset tiny   # the whole plan on a CPU in minutes
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from reforma_jax import evaluate, methods, paper, runlog
+from reforma_jax.config import ALPHA_TRAIN, TrainConfig, build_config
+from reforma_jax.rl.attack import AttackBudget
+from reforma_jax.rl.herd import parse_worst_k
+from reforma_jax.rundir import RunDir
+from reforma_jax.store import Store, digest
+
+TASKS = ("hover", "gate")
+STAGES = ("train", "evaluate", "tables", "table4", "fig3", "fig4", "report")
+# --only also takes a table or figure, which selects the stages it needs (and, for table2/3, its task)
+ONLY = {"table2": ("train", "evaluate", "tables"), "table3": ("train", "evaluate", "tables"),
+        "table4": ("table4",), "fig3": ("train", "fig3"), "fig4": ("train", "fig4")}
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """Every knob of a reproduction, as data."""
+
+    name: str
+    train_preset: str  # reforma_jax.config preset of every training run
+    seeds: int
+    steps: int  # phase-1 env steps per seed
+    adapt_steps: int  # phase-2 env steps per seed (REFORMA, REFORMA-n)
+    episodes: int  # evaluation episodes per condition (common random numbers)
+    budget: AttackBudget
+    train_overrides: tuple[tuple[str, Any], ...] = ()
+    table4_grid: tuple[tuple[int, str], ...] = tuple(paper.TABLE4_PAPER)
+    table4_seeds: int = 5
+    fig3_multiples: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
+    fig4_levels: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25)
+    fig4_every: int = 200
+    fig4_episodes: tuple[int, int] = (16, 64)  # staircase episodes, calibration episodes
+    eval_seed: int = 12345
+
+
+PRESETS = {
+    "gpu": Preset("gpu", "gpu", seeds=10, steps=30_000_000, adapt_steps=10_000_000, episodes=1024,
+                  budget=AttackBudget()),
+    "cpu": Preset("cpu", "cpu", seeds=2, steps=4_000_000, adapt_steps=500_000, episodes=128,
+                  budget=AttackBudget(seeds=2, iterations=20, envs=256, select_episodes=64), table4_seeds=2),
+    "tiny": Preset("tiny", "tiny", seeds=2, steps=1024, adapt_steps=256, episodes=8,
+                   budget=AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2, select_episodes=8),
+                   train_overrides=(("task.episode_s", 1.0),), table4_grid=((5, "30%"), (10, "30%")), table4_seeds=2,
+                   fig3_multiples=(0.0, 1.0, 1.5), fig4_levels=(0.0, 0.5, 1.0), fig4_every=20,
+                   fig4_episodes=(2, 4)),
+}
+
+# Rates for --dry-run's estimates before anything has run in DIR (then DIR/timings.json replaces them). GPU: one
+# NVIDIA H200, 10 vmapped seeds (BENCHMARKS.md, "Training cost per method" and "Evaluation cost"); CPU: 2 cores.
+RATES = {"gpu": {"ppo": 1.04e7, "rarl": 7.0e6, "herd": 5.2e6, "phase2": 1.36e6, "attack": 3.9e6, "compile": 30.0,
+                 "fixed": 1.0},
+         "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "phase2": 1.0e4, "attack": 5.0e4, "compile": 15.0,
+                 "fixed": 3.0}}
+
+
+@dataclasses.dataclass
+class Unit:
+    """One resumable piece of work: `done()` says whether its result is already kept, `run(progress)` makes it
+    (progress(fraction) may be called as it goes), `estimate` is the device seconds it is expected to take. A
+    `derived` unit (a table, a figure file, the report) only reads kept results and writes files: it always runs,
+    and computes nothing."""
+
+    stage: str
+    name: str
+    estimate: float
+    done: Callable[[], bool]
+    run: Callable[[Callable[[float], None]], None]
+    derived: bool = False
+
+
+def derived(stage: str, name: str, write: Callable[[], Any]) -> Unit:
+    return Unit(stage, name, 0.0, lambda: False, lambda _p: write(), derived=True)
+
+
+class Stopped(Exception):
+    """Ctrl-C, SIGTERM or --time-limit: the finished units are kept; the same command continues."""
+
+
+@dataclasses.dataclass
+class Context:
+    out: Path
+    preset: Preset
+    controllers: tuple[str, ...]
+    tasks: tuple[str, ...]
+    store: Store
+    methods: tuple[str, ...]
+    backend: str
+    deadline: float | None = None  # perf_counter() past which no unit starts and training stops at a chunk
+    timings: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    def check_time(self) -> None:
+        if self.deadline is not None and time.perf_counter() >= self.deadline:
+            raise Stopped("the time limit was reached")
+
+
+# --- training runs -------------------------------------------------------------------------------------------------
+def train_config(p: Preset, task: str, method: str, controller: str, **extra: Any) -> TrainConfig:
+    over = {"task": task, "method": method, "controller": controller, "seeds": extra.pop("seeds", p.seeds),
+            "total_steps": p.steps, **dict(p.train_overrides), **extra}
+    if methods.get(method).adaptation is not None:
+        over["adapt_steps"] = p.adapt_steps
+    return build_config(p.train_preset, over)
+
+
+def run_label(cfg: TrainConfig) -> str:
+    """controller-task-method, with -m<m>-k<k> where the herd is not the method's own (Table IV's grid)."""
+    spec = methods.get(cfg.method)
+    own = (cfg.herd_size, cfg.worst_k) == (spec.herd_size, parse_worst_k(spec.worst_k, spec.herd_size))
+    return f"{cfg.controller}-{cfg.task}-{cfg.method}" + ("" if own else f"-m{cfg.herd_size}-k{cfg.worst_k}")
+
+
+def run_dir(ctx: Context, cfg: TrainConfig) -> Path:
+    """A run's directory: its label and the digest of its whole config. A changed setting is another run, and one
+    config is one run wherever the plan needs it (Table IV's m = 10, k = 3 row is Table II's ROLAH run)."""
+    return ctx.out / "runs" / f"{run_label(cfg)}-{digest(cfg.to_dict())[:10]}"
+
+
+def _finished(d: Path) -> bool:
+    s = RunDir(d).read_summary()
+    return bool(s and s.get("deployed") and not s.get("interrupted"))
+
+
+def _train_estimate(ctx: Context, cfg: TrainConfig) -> float:
+    r = RATES["gpu" if ctx.backend != "cpu" else "cpu"]
+    rate = r["ppo"] if not cfg.has_herd else r["rarl"] if cfg.herd_size == 1 else r["herd"]
+    steps = cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter * cfg.seeds
+    t = steps / rate + r["compile"]
+    if cfg.has_adaptation:
+        t += cfg.adapt_iters * cfg.steps_per_iter * cfg.seeds / r["phase2"] + r["compile"]
+    return t
+
+
+def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train") -> Unit:
+    from reforma_jax import checkpoint, train
+
+    d, label = run_dir(ctx, cfg), run_label(cfg)
+
+    def run(progress: Callable[[float], None]) -> None:
+        total = cfg.num_chunks * cfg.iters_per_chunk + (cfg.adapt_iters if cfg.has_adaptation else 0)
+        done = {"phase1": 0, "phase2": 0}
+
+        def on_chunk(phase: str, row: dict) -> None:
+            done[phase] = row["iteration"]
+            progress((done["phase1"] + done["phase2"]) / total)
+
+        resume = checkpoint.latest_step(RunDir(d).phase("phase1").checkpoints) is not None
+        s = train.run(cfg, d, resume=resume, progress=False, progress_fn=on_chunk, deadline=ctx.deadline)
+        if s["interrupted"]:
+            raise Stopped(f"training {label} stopped at a checkpoint")
+
+    return Unit(stage, label, _train_estimate(ctx, cfg), lambda: _finished(d), run)
+
+
+def run_of(ctx: Context, controller: str, task: str, method: str) -> tuple[TrainConfig, Path]:
+    cfg = train_config(ctx.preset, task, method, controller)
+    return cfg, run_dir(ctx, cfg)
+
+
+def table_runs(ctx: Context) -> dict[tuple[str, str, str], tuple[TrainConfig, Path]]:
+    """{(controller, task, method): (config, run dir)} of Tables II–III."""
+    return {(c, t, m): run_of(ctx, c, t, m) for c in ctx.controllers for t in ctx.tasks for m in ctx.methods}
+
+
+def fig3_methods() -> tuple[str, ...]:
+    """Fig. 3 compares the methods with an adaptation module (REFORMA, REFORMA-n), whatever --methods says."""
+    return tuple(m for m in methods.names() if methods.get(m).adaptation)
+
+
+# --- evaluation units ----------------------------------------------------------------------------------------------
+def _eval_estimate(ctx: Context, cfg: TrainConfig, n_learned: int, n_fixed: int) -> float:
+    r = RATES["gpu" if ctx.backend != "cpu" else "cpu"]
+    b = ctx.preset.budget
+    return n_fixed * r["fixed"] + n_learned * (b.env_steps * b.seeds * cfg.seeds / r["attack"] + r["compile"] / 3)
+
+
+def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: list[tuple[str, float]]) -> bool:
+    """Whether every unit of these conditions of run `d` is in the store (False while the run is not trained)."""
+    if not _finished(d):
+        return False
+    cfg, policies = evaluate.load_run(d)
+    return evaluate.pending_units(cfg.task_config(), policies, Store(ctx.store.root), episodes=ctx.preset.episodes,
+                                  seed=ctx.preset.eval_seed, fixed=fixed, learned=learned,
+                                  budget=ctx.preset.budget) == 0
+
+
+def _evaluate(ctx: Context, cfg: TrainConfig, policies: Any, fixed: tuple[str, ...],
+              learned: list[tuple[str, float]], store: Store) -> dict[str, list]:
+    return evaluate.evaluate_policies(cfg.task_config(), policies, episodes=ctx.preset.episodes,
+                                      seed=ctx.preset.eval_seed, fixed=fixed, learned=learned,
+                                      budget=ctx.preset.budget, log=lambda *_: None, store=store)
+
+
+def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[str, ...],
+              learned: list[tuple[str, float]], stage: str) -> Unit:
+    def run(progress: Callable[[float], None]) -> None:
+        c, policies = evaluate.load_run(d)
+        _evaluate(ctx, c, policies, fixed, learned, ctx.store)
+
+    return Unit(stage, label, _eval_estimate(ctx, cfg, len(learned), len(fixed)),
+                lambda: _conditions_done(ctx, d, fixed, learned), run)
+
+
+def suite_conditions() -> tuple[tuple[str, ...], list[tuple[str, float]]]:
+    conds = evaluate.learned_conditions(ALPHA_TRAIN)
+    return evaluate.FIXED, [conds[i] for i in (1, 0, 2)] + conds[3:]  # α_train first
+
+
+def fig3_conditions(p: Preset) -> tuple[tuple[str, ...], list[tuple[str, float]]]:
+    alphas = [round(m * ALPHA_TRAIN, 6) for m in p.fig3_multiples]
+    return ("none",), [(f"learned@{a:g}", a) for a in alphas if a > 0]
+
+
+def table4_config(ctx: Context, m: int, k: str) -> TrainConfig:
+    return train_config(ctx.preset, "hover", "rolah", ctx.controllers[0], herd_size=m, worst_k=k,
+                        seeds=ctx.preset.table4_seeds)
+
+
+# --- the plan ------------------------------------------------------------------------------------------------------
+def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
+    units: list[Unit] = []
+    runs = table_runs(ctx)
+    fixed, learned = suite_conditions()
+    c0 = ctx.controllers[0]
+    if "train" in stages:
+        needed = dict(runs) if {"tables", "evaluate"} & set(stages) else {}
+        if "fig3" in stages:
+            needed.update({(c0, t, m): run_of(ctx, c0, t, m) for t in ctx.tasks for m in fig3_methods()})
+        if "fig4" in stages and "gate" in ctx.tasks:
+            needed[(c0, "gate", "reforma")] = run_of(ctx, c0, "gate", "reforma")
+        units += [train_unit(ctx, cfg) for cfg, _ in needed.values()]
+    if "evaluate" in stages:
+        units += [eval_unit(ctx, cfg, d, f"{'-'.join(k)}", fixed, learned, "evaluate") for k, (cfg, d) in runs.items()]
+    if "tables" in stages:
+        for c in ctx.controllers:
+            for t in ctx.tasks:
+                units.append(derived("tables", paper.table_name(t, c), lambda c=c, t=t: write_suite_table(ctx, c, t)))
+    if "table4" in stages:
+        for m, k in ctx.preset.table4_grid:
+            cfg = table4_config(ctx, m, k)
+            units.append(train_unit(ctx, cfg, stage="table4"))
+            units.append(eval_unit(ctx, cfg, run_dir(ctx, cfg), run_label(cfg) + "-eval", ("none", "noiseX"),
+                                   [("learned1x", ALPHA_TRAIN)], "table4"))
+        units.append(derived("table4", "table4_hover", lambda: write_table4(ctx)))
+    if "fig3" in stages:
+        f_fixed, f_learned = fig3_conditions(ctx.preset)
+        for t in ctx.tasks:
+            for m in fig3_methods():
+                cfg, d = run_of(ctx, c0, t, m)
+                units.append(eval_unit(ctx, cfg, d, f"{t}-{m}-alpha-sweep", f_fixed, f_learned, "fig3"))
+        units.append(derived("fig3", "fig3_alpha_sweep", lambda: write_fig3(ctx)))
+    if "fig4" in stages and "gate" in ctx.tasks:
+        cfg, d = run_of(ctx, c0, "gate", "reforma")
+        units.append(Unit("fig4", "fig4_latent_gate", _eval_estimate(ctx, cfg, 1, 2) / max(cfg.seeds, 1),
+                          lambda: _fig4_data(ctx, d, compute=False) is not None,
+                          lambda _p: write_fig4(ctx, d)))
+    if "report" in stages:
+        units.append(derived("report", "report.md", lambda: write_report(ctx)))
+    return units
+
+
+# --- artifacts -----------------------------------------------------------------------------------------------------
+def _provenance(ctx: Context, what: str, **extra: Any) -> dict[str, Any]:
+    return {"artifact": what, "command": " ".join(["python -m reforma_jax.reproduce", *sys.argv[1:]]),
+            "preset": dataclasses.asdict(ctx.preset), "versions": runlog.versions(),
+            "date": time.strftime("%Y-%m-%d"), **extra}
+
+
+def write_suite_table(ctx: Context, controller: str, task: str) -> dict[str, Any]:
+    runs = table_runs(ctx)
+    dirs = [runs[(controller, task, m)][1] for m in ctx.methods]
+    res = evaluate.evaluate_runs(dirs, episodes=ctx.preset.episodes, seed=ctx.preset.eval_seed,
+                                 budget=ctx.preset.budget, log=lambda *_: None, store=ctx.store)
+    cfg = runs[(controller, task, ctx.methods[0])][0]
+    header = (f"{cfg.seeds} seeds per method (vmapped), {cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,}"
+              f" env steps per seed ({ctx.preset.train_preset} preset; REFORMA / REFORMA-n: + "
+              f"{ctx.preset.adapt_steps:,} in phase 2); {res['episodes']} evaluation episodes (common random "
+              f"numbers); learned adversary: the strongest of {ctx.preset.budget.seeds} fresh adversaries, "
+              f"{ctx.preset.budget.env_steps:,} env steps each; α_train = {ALPHA_TRAIN}. Rows marked (paper) are "
+              "the paper's; its learned rows and category are at its literal α = 0.005 / 0.01 / 0.015 (ours: the "
+              "α_train multiples; the literal α are the `learned@` columns).")
+    res = paper.write_table(res | {"provenance": _provenance(ctx, paper.table_name(task, controller))},
+                            ctx.out / "tables", header)
+    return res
+
+
+def write_table4(ctx: Context) -> dict[str, Any]:
+    p = ctx.preset
+    configs = []
+    for m, k in p.table4_grid:
+        cfg = table4_config(ctx, m, k)
+        d = run_dir(ctx, cfg)
+        c, policies = evaluate.load_run(d)
+        per = _evaluate(ctx, c, policies, ("none", "noiseX"), [("learned1x", ALPHA_TRAIN)], ctx.store)
+        summ = evaluate.summarize(per, ["learned1x"])
+        configs.append({"herd_size": m, "worst_k": k, "k": cfg.worst_k, "num_envs": cfg.num_envs,
+                        "run_dir": str(d), "conditions": summ["conditions"],
+                        "per_adversary": {n: v for n, v in per.items() if n.endswith(":per_adversary")},
+                        "training": RunDir(d).read_summary()})
+    res = {"table": "table4", "settings": {"task": "hover", "controller": ctx.controllers[0],
+                                           "preset": p.train_preset, "seeds": p.table4_seeds, "steps": p.steps,
+                                           "episodes": p.episodes, "eval_seed": p.eval_seed,
+                                           "alpha_train": ALPHA_TRAIN, "attack_budget": p.budget.as_dict()},
+           "configs": configs, "skipped": [],
+           "paper": [{"herd_size": m, "worst_k": k, **dict(zip(paper.TABLE4_CONDITIONS, v, strict=True))}
+                     for (m, k), v in paper.TABLE4_PAPER.items()], "provenance": _provenance(ctx, "table4_hover")}
+    out = ctx.out / "tables"
+    out.mkdir(parents=True, exist_ok=True)
+    runlog.write_json(out / "table4_hover.json", res)
+    (out / "table4_hover.md").write_text(paper.table4_header(res) + paper.table4_md(res))
+    return res
+
+
+def write_fig3(ctx: Context) -> dict[str, Any]:
+    p = ctx.preset
+    f_fixed, f_learned = fig3_conditions(p)
+    alphas = [round(m * ALPHA_TRAIN, 6) for m in p.fig3_multiples]
+    res = {"figure": "fig3", "settings": {"alphas": alphas, "alpha_train": ALPHA_TRAIN,
+                                          "train_range": [0.0, 1.2 * ALPHA_TRAIN], "episodes": p.episodes,
+                                          "eval_seed": p.eval_seed, "attack_budget": p.budget.as_dict()},
+           "tasks": {}, "skipped": [], "provenance": _provenance(ctx, "fig3_alpha_sweep")}
+    for t in ctx.tasks:
+        entry = {"runs": {}}
+        for m in fig3_methods():
+            d = run_of(ctx, ctx.controllers[0], t, m)[1]
+            c, policies = evaluate.load_run(d)
+            per = _evaluate(ctx, c, policies, f_fixed, f_learned, ctx.store)
+            names = ["none" if a == 0 else f"learned@{a:g}" for a in alphas]
+            ps = np.array([per[n] for n in names])  # [alphas, seeds]
+            entry["runs"][m] = {"run_dir": str(d), "seeds": ps.shape[1], "conditions": names,
+                                "per_seed": ps.tolist(), "mean": ps.mean(1).tolist(), "std": ps.std(1).tolist(),
+                                "per_adversary": {n: v for n, v in per.items() if n.endswith(":per_adversary")}}
+        res["tasks"][t] = entry
+    out = ctx.out / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    runlog.write_json(out / "fig3_alpha_sweep.json", res)
+    (out / "fig3_alpha_sweep.md").write_text(paper.fig3_header(res) + paper.fig3_md(res))
+    paper.plot_fig3(res, out / "fig3_alpha_sweep.png")
+    return res
+
+
+def _fig4_key(ctx: Context, d: Path) -> dict[str, Any]:
+    from reforma_jax.policy import fingerprint, load_policy
+
+    p = ctx.preset
+    return {"kind": "fig4", "policy": fingerprint(load_policy(RunDir(d).policy(0))[0]), "levels": p.fig4_levels,
+            "every": p.fig4_every, "episodes": p.fig4_episodes, "budget": p.budget.as_dict(), "seed": p.eval_seed}
+
+
+def _fig4_data(ctx: Context, d: Path, compute: bool) -> dict[str, Any] | None:
+    if not _finished(d):
+        return None
+    key = _fig4_key(ctx, d)
+    if (got := ctx.store.get(key)) is not None or not compute:
+        return got
+    from reforma_jax import latent, tasks
+
+    p = ctx.preset
+    cfg, carry = latent.load_phase2(d)
+    policy, prot, _ = latent.seed_parts(cfg, carry, 0)
+    T = len(p.fig4_levels) * p.fig4_every
+    schedule = latent.staircase(np.float32(p.fig4_levels) * ALPHA_TRAIN, p.fig4_every)[:T]
+    adversary, scores = latent.fresh_adversary(cfg.task_config(), policy, ALPHA_TRAIN, seeds=p.budget.seeds,
+                                               iterations=p.budget.iterations, envs=p.budget.envs,
+                                               unroll=p.budget.unroll, minibatches=p.budget.minibatches,
+                                               episodes=p.fig4_episodes[1], seed=p.eval_seed)
+    data = latent.figure4_data(tasks.Env(latent.long_task(cfg, T)), policy, adversary, schedule, prot=prot,
+                               stair_episodes=p.fig4_episodes[0], calib_episodes=p.fig4_episodes[1],
+                               seed=p.eval_seed)
+    value = json.loads(json.dumps({**data, "adversary": {"kind": "fresh", "alpha": ALPHA_TRAIN,
+                                                         "return_per_adv_seed_at_alpha_train": scores}},
+                                  default=lambda x: np.asarray(x).tolist()))
+    ctx.store.put(key, value)
+    return value
+
+
+def write_fig4(ctx: Context, d: Path) -> dict[str, Any]:
+    from reforma_jax import latent
+
+    data = _fig4_data(ctx, d, compute=True)
+    cfg = RunDir(d).read_config()
+    res = {"figure": "fig4", "task": cfg.task, "method": cfg.method, "controller": cfg.controller,
+           "run_dir": str(d), "seed_index": 0, "alpha_train": ALPHA_TRAIN,
+           "levels_x_alpha_train": list(ctx.preset.fig4_levels), "every": ctx.preset.fig4_every, **data,
+           "provenance": _provenance(ctx, "fig4_latent_gate")}
+    out = ctx.out / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    runlog.write_json(out / "fig4_latent_gate.json", res)
+    latent.plot(res, out / "fig4_latent_gate.png", title=f"Fig. 4: ẑ on {cfg.task} ({cfg.method}, {cfg.controller}),"
+                                                          f" α stepping up every {ctx.preset.fig4_every} steps")
+    return res
+
+
+def write_report(ctx: Context) -> None:
+    """report.md: every table and figure written so far, the paper's values beside ours, each stage's time."""
+    lines = ["# REFORMA reproduced", "",
+             f"`python -m reforma_jax.reproduce {' '.join(sys.argv[1:])}` — preset {ctx.preset.name}, controllers "
+             f"{', '.join(ctx.controllers)}, tasks {', '.join(ctx.tasks)}; {time.strftime('%Y-%m-%d')}; "
+             f"{', '.join(runlog.versions()['devices'])}.", ""]
+    for f in sorted((ctx.out / "tables").glob("table[23]_*.md")):
+        lines += [f.read_text(), f"![{f.stem}](tables/{f.stem}.png)", ""]
+    for name in ("tables/table4_hover.md", "figures/fig3_alpha_sweep.md"):
+        if (ctx.out / name).is_file():
+            lines += [(ctx.out / name).read_text(), ""]
+    for png in ("figures/fig3_alpha_sweep.png", "figures/fig4_latent_gate.png"):
+        if (ctx.out / png).is_file():
+            lines += [f"![{Path(png).stem}]({png})", ""]
+    times = json.loads((ctx.out / "timings.json").read_text()) if (ctx.out / "timings.json").is_file() else {}
+    if times:
+        lines += ["## Device time per stage (measured, seconds)", "", "| stage | units | seconds |", "|---|---|---|"]
+        by: dict[str, list[float]] = {}
+        for k, v in times.items():
+            by.setdefault(k.split("/", 1)[0], []).append(v)
+        lines += [f"| {s} | {len(v)} | {sum(v):.0f} |" for s, v in by.items()]
+    (ctx.out / "report.md").write_text("\n".join(lines) + "\n")
+
+
+# --- driving the plan ----------------------------------------------------------------------------------------------
+def _timings_path(ctx: Context) -> Path:
+    return ctx.out / "timings.json"
+
+
+def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str, Any]:
+    """Run every unit that is not done, stage by stage, with a progress bar per stage (its total is the stage's
+    estimated seconds, so its rate and ETA read in estimated device seconds)."""
+    from tqdm import tqdm
+
+    times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
+    computed: list[str] = []
+    for stage in dict.fromkeys(u.stage for u in units):
+        todo = [u for u in units if u.stage == stage]
+        pending = [u for u in todo if not u.done()]
+        est = {u.name: times.get(f"{stage}/{u.name}", u.estimate) for u in pending}
+        bar = tqdm(total=max(sum(est.values()), 1e-9), disable=not progress, desc=f"{stage} ({len(pending)}/"
+                   f"{len(todo)} to do)", unit="s", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} est. s "
+                   "[{elapsed}<{remaining}]")
+        for u in pending:
+            ctx.check_time()
+            base = bar.n
+            t0 = time.perf_counter()
+            u.run(lambda f, base=base, e=est[u.name], bar=bar: bar.update(base + f * e - bar.n))
+            if not u.derived:
+                times[f"{stage}/{u.name}"] = time.perf_counter() - t0
+                runlog.write_json(_timings_path(ctx), times)
+                computed.append(f"{stage}/{u.name}")
+            bar.update(base + est[u.name] - bar.n)
+        bar.close()
+    return {"computed": computed, "store_puts": ctx.store.puts, "store_hits": ctx.store.hits}
+
+
+def dry_run(ctx: Context, units: list[Unit]) -> str:
+    times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
+    lines = [f"plan: preset {ctx.preset.name}, controllers {', '.join(ctx.controllers)}, tasks "
+             f"{', '.join(ctx.tasks)}, out {ctx.out} (estimated device seconds; 'measured' where DIR/timings.json "
+             "has the unit)", "", "| stage | units | to do | estimated s | of which measured |",
+             "|---|---|---|---|---|"]
+    total = 0.0
+    for stage in dict.fromkeys(u.stage for u in units):
+        todo = [u for u in units if u.stage == stage]
+        pending = [u for u in todo if not u.done()]
+        measured = [u for u in pending if f"{stage}/{u.name}" in times]
+        est = sum(times.get(f"{stage}/{u.name}", u.estimate) for u in pending)
+        total += est
+        lines.append(f"| {stage} | {len(todo)} | {len(pending)} | {est:.0f} | {len(measured)} |")
+    lines.append(f"| all | {len(units)} | | {total:.0f} ({total / 60:.1f} min) | |")
+    return "\n".join(lines)
+
+
+def _stages(only: str | None) -> tuple[tuple[str, ...], tuple[str, ...] | None]:
+    """--only → (stages, tasks or None for all)."""
+    if not only:
+        return STAGES, None
+    stages: list[str] = []
+    tasks: set[str] = set()
+    for item in (x.strip() for x in only.split(",") if x.strip()):
+        if item in STAGES:
+            stages.append(item)
+        elif item in ONLY:
+            stages += ONLY[item]
+            tasks |= {"hover"} if item == "table2" else {"gate"} if item == "table3" else set()
+        else:
+            raise ValueError(f"--only: unknown stage or artifact {item!r}; valid: {', '.join((*STAGES, *ONLY))}")
+    return tuple(s for s in STAGES if s in stages or s == "report"), tuple(sorted(tasks)) or None
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m reforma_jax.reproduce", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True, metavar="DIR", help="the result store and every artifact")
+    ap.add_argument("--preset", default="auto", help=f"auto (gpu on a GPU, tiny on a CPU), {', '.join(PRESETS)}")
+    ap.add_argument("--controllers", default="parity,cascade", help="parity, cascade or both (comma-separated)")
+    ap.add_argument("--seeds", type=int, default=None, help="training seeds per method (default: the preset's)")
+    ap.add_argument("--methods", default=None,
+                    help="the methods of Tables II–III, comma-separated (default: every registered method; Fig. 3 "
+                         "and 4 always use the methods with an adaptation module)")
+    ap.add_argument("--only", default=None, help=f"stages or artifacts, e.g. table2,fig3 ({', '.join(ONLY)})")
+    ap.add_argument("--dry-run", action="store_true", help="print the plan with estimated device time; run nothing")
+    ap.add_argument("--time-limit", type=float, default=None, metavar="S",
+                    help="stop cleanly after S seconds (a job's limit); the same command continues")
+    ap.add_argument("--no-cache", action="store_true", help="no persistent XLA compilation cache")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        import jax
+
+        backend = jax.default_backend()
+        name = ("tiny" if backend == "cpu" else "gpu") if args.preset == "auto" else args.preset
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; valid: auto, {', '.join(PRESETS)}")
+        preset = PRESETS[name]
+        if args.seeds is not None:
+            if args.seeds < 1:
+                raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+            preset = dataclasses.replace(preset, seeds=args.seeds)
+        controllers = tuple(c.strip() for c in args.controllers.split(",") if c.strip())
+        bad = [c for c in controllers if c not in ("parity", "cascade")]
+        if bad or not controllers:
+            raise ValueError(f"--controllers: unknown {bad or args.controllers!r}; valid: parity, cascade")
+        stages, only_tasks = _stages(args.only)
+        chosen = methods.names() if args.methods is None else tuple(
+            dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
+        for m in chosen:
+            methods.get(m)  # an unknown name is a clear error
+        if not chosen:
+            raise ValueError("--methods: no method given")
+        if args.time_limit is not None and args.time_limit <= 0:
+            raise ValueError(f"--time-limit must be > 0, got {args.time_limit}")
+    except ValueError as e:
+        ap.error(str(e))
+    out = Path(args.out)
+    if not args.no_cache:
+        from reforma_jax.xla_cache import enable
+
+        enable()
+    ctx = Context(out=out, preset=preset, controllers=controllers, tasks=only_tasks or TASKS,
+                  store=Store(out / "store"), methods=chosen, backend=backend,
+                  deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit)
+    units = plan(ctx, stages)
+    print(dry_run(ctx, units), flush=True)
+    if args.dry_run:
+        return 0
+    previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    t0 = time.perf_counter()
+    try:
+        res = execute(ctx, units, progress=not args.no_progress)
+    except (Stopped, KeyboardInterrupt) as e:
+        print(f"\nstopped ({e or 'interrupted'}): every finished unit is kept in {out}; run the same command to "
+              "continue", file=sys.stderr, flush=True)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    print(f"done in {time.perf_counter() - t0:.0f} s: {len(res['computed'])} unit(s) computed, {res['store_puts']} new "
+          f"result(s) kept, {res['store_hits']} found in the store; report: {out / 'report.md'}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""The one result store: finished units of work kept atomically under a key of everything that determines them.
+
+A unit is, for example, one policy seed's return under one evaluation condition. Its key is the SHA-256 of a
+canonical JSON of its determinants (the policy's fingerprint, the task, the condition, the attack budget, the
+episode set), so a stopped computation resumes where it was (finished units are found), and a changed setting
+recomputes only the units whose key it changes. A unit is written to a temporary file and renamed into place:
+a writer killed at any moment (SIGKILL included) leaves either the old state or the whole unit, and a stray
+temporary file is ignored. A file that does not parse is treated as missing and recomputed.
+
+    STORE/units/<2 hex>/<key>.json    {"key": {...determinants...}, "value": {...}, "made": {...provenance...}}
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+VERSION = 1  # bump when the meaning of a stored value changes: every unit is then recomputed
+
+
+def default_root() -> Path:
+    """$REFORMA_JAX_STORE, else the user's cache folder (XDG_CACHE_HOME or ~/.cache)/reforma_jax/store."""
+    if os.environ.get("REFORMA_JAX_STORE"):
+        return Path(os.environ["REFORMA_JAX_STORE"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "reforma_jax" / "store"
+
+
+def _canonical(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def digest(determinants: dict[str, Any]) -> str:
+    """The key of a unit: SHA-256 of the canonical JSON of its determinants (and the store version)."""
+    return hashlib.sha256(_canonical({"store_version": VERSION, **determinants}).encode()).hexdigest()
+
+
+class Store:
+    """A folder of finished units; `None` as root is a store that keeps nothing (every unit is computed)."""
+
+    def __init__(self, root: str | Path | None):
+        self.root = None if root is None else Path(root)
+        self.hits = 0  # units found this process (a second identical run computes nothing: hits only)
+        self.puts = 0
+
+    def _path(self, key: str) -> Path:
+        return self.root / "units" / key[:2] / f"{key}.json"
+
+    def get(self, determinants: dict[str, Any]) -> dict[str, Any] | None:
+        """The unit's value, or None if it is not there (or its file is unreadable: it is then recomputed)."""
+        if self.root is None:
+            return None
+        path = self._path(digest(determinants))
+        try:
+            unit = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(unit, dict) or "value" not in unit:
+            return None
+        self.hits += 1
+        return unit["value"]
+
+    def put(self, determinants: dict[str, Any], value: dict[str, Any], made: dict[str, Any] | None = None) -> None:
+        """Keep a finished unit (atomically: a temporary file, flushed, then renamed)."""
+        if self.root is None:
+            return
+        key = digest(determinants)
+        path = self._path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        body = json.dumps({"key": determinants, "value": value,
+                           "made": {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **(made or {})}})
+        with tmp.open("w") as f:
+            f.write(body)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        self.puts += 1
+
+    def units(self) -> list[dict[str, Any]]:
+        """Every readable unit (key, value, made), for inspection."""
+        if self.root is None or not (self.root / "units").is_dir():
+            return []
+        out = []
+        for p in sorted((self.root / "units").glob("*/*.json")):
+            try:
+                out.append(json.loads(p.read_text()))
+            except (OSError, ValueError):
+                continue
+        return out

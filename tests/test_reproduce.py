@@ -1,0 +1,74 @@
+"""The one command (reforma_jax/reproduce.py), end to end on the tiny preset: both tasks on one controller, every
+method, Table IV and Figs. 3–4; every artifact is written, and a second run computes nothing."""
+
+import json
+import re
+
+import pytest
+
+from reforma_jax import methods, reproduce
+
+ARGS = ["--preset", "tiny", "--controllers", "parity", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def paper_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    assert reproduce.main(["--out", str(out), *ARGS]) == 0
+    return out
+
+
+def test_every_artifact_and_nothing_twice(paper_dir, capsys):
+    capsys.readouterr()
+    for name in ("table2_hover", "table3_gate"):
+        for ext in ("md", "json", "png"):
+            assert (paper_dir / "tables" / f"{name}.{ext}").stat().st_size > 100, (name, ext)
+        res = json.loads((paper_dir / "tables" / f"{name}.json").read_text())
+        assert [r["method"] for r in res["runs"]] == list(methods.names())
+        assert all(0.0 <= r["categories"]["overall"]["mean"] <= 1.0 for r in res["runs"])
+        assert res["provenance"]["command"].startswith("python -m reforma_jax.reproduce")
+    assert "| m | k |" in (paper_dir / "tables" / "table4_hover.md").read_text()
+    for f in ("fig3_alpha_sweep.png", "fig3_alpha_sweep.json", "fig3_alpha_sweep.md", "fig4_latent_gate.png",
+              "fig4_latent_gate.json"):
+        assert (paper_dir / "figures" / f).stat().st_size > 100, f
+    report = (paper_dir / "report.md").read_text()
+    assert "(paper)" in report and "](figures/fig3_alpha_sweep.png)" in report and "| stage | units |" in report
+    timings = json.loads((paper_dir / "timings.json").read_text())
+    assert {k.split("/")[0] for k in timings} == {"train", "evaluate", "table4", "fig3", "fig4"}
+
+    assert reproduce.main(["--out", str(paper_dir), *ARGS]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"\| all \| \d+ \| \| 0 \(0\.0 min\)", out), out  # the plan: nothing left to do
+    assert re.search(r": 0 unit\(s\) computed, 0 new result\(s\) kept, [1-9]\d* found in the store", out), out
+
+
+def test_dry_run_and_only(paper_dir, tmp_path, capsys):
+    assert reproduce.main(["--out", str(tmp_path / "fresh"), "--dry-run", "--only", "table2", *ARGS]) == 0
+    out = capsys.readouterr().out
+    assert "| train |" in out and "| evaluate |" in out and "| table4 |" not in out
+    assert not (tmp_path / "fresh" / "runs").exists()  # a dry run makes nothing
+    # the finished directory's plan reads its measured times: nothing left to do
+    assert reproduce.main(["--out", str(paper_dir), "--dry-run", *ARGS]) == 0
+    assert re.search(r"\| all \| \d+ \| \| 0 \(0\.0 min\)", capsys.readouterr().out)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--only", "table9"], "unknown stage or artifact 'table9'"),
+    (["--controllers", "pid"], "--controllers: unknown"),
+    (["--preset", "huge"], "unknown preset 'huge'"),
+    (["--seeds", "0"], "--seeds must be >= 1"),
+    (["--time-limit", "-1"], "--time-limit must be > 0"),
+])
+def test_bad_input_names_itself(tmp_path, capsys, argv, message):
+    with pytest.raises(SystemExit) as e:
+        reproduce.main(["--out", str(tmp_path), *argv])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_time_limit_stops_cleanly_and_the_same_command_continues(tmp_path, capsys):
+    """A limit that expires before the first unit: exit 130, a line saying how to continue, and nothing half-made
+    (the stop between units; a training run stopped mid-way resumes from its checkpoint, tests/test_train.py)."""
+    argv = ["--out", str(tmp_path), "--only", "table2", *ARGS]
+    assert reproduce.main([*argv, "--time-limit", "1e-9"]) == 130
+    assert "the same command" in capsys.readouterr().err
+    assert not (tmp_path / "tables").exists()

@@ -159,7 +159,7 @@ class Env:
     # --- step -------------------------------------------------------------------------------------------
     def step(
         self, state: EnvState, action: jax.Array, adv_action: jax.Array | None = None,
-        alpha: jax.Array | None = None, disturbance: D.Disturbance | None = None,
+        alpha: jax.Array | None = None, disturbance: D.Disturbance | None = None, auto_reset: bool = True,
     ) -> EnvState:
         """One policy step with the protagonist action a^p ∈ [−1, 1]^4.
 
@@ -169,6 +169,9 @@ class Env:
           step's α_{t+1}, also after an auto-reset), so e_t tells μ the α that acts. Apply `with_alpha(state,
           alpha[0])` after `reset` for e_0 as well.
         disturbance: an evaluation disturbance applied to a^p before mixing (none by default).
+        auto_reset: False leaves a finished episode as it is (the flags, reward and obs of its last step; the
+          caller resets, as brax's AutoResetWrapper or gymnasium's disabled autoreset do). Stepping on past the
+          end keeps flying the same drone, `t` counting on (truncated stays set past T_max).
         """
         cfg = self.cfg
         key, k_dist = jax.random.split(state.key)
@@ -203,16 +206,19 @@ class Env:
             metrics={"episode_return": ep_return,
                      "last_return": jnp.where(done, ep_return / cfg.max_steps, state.metrics["last_return"])},
         )
-        # Auto-reset: a new drone, start and α; keep this step's reward/flags and the pre-reset observation.
-        fresh = self.reset(key)
-        fresh = fresh.replace(
-            reward=reward, terminated=failed, truncated=truncated, final_obs=obs, final_priv=state.priv,
-            metrics={"episode_return": jnp.float32(0.0), "last_return": stepped.metrics["last_return"]},
-        )
-        # The history is left out of the select (it would copy the whole buffer every step): the new entry goes
-        # to index t mod H of the old buffer, and after a reset (t = 0) `history.window` masks the stale rest.
-        out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh.replace(history=None),
-                           stepped.replace(history=None))
+        if auto_reset:
+            # A new drone, start and α; keep this step's reward/flags and the pre-reset observation.
+            fresh = self.reset(key)
+            fresh = fresh.replace(
+                reward=reward, terminated=failed, truncated=truncated, final_obs=obs, final_priv=state.priv,
+                metrics={"episode_return": jnp.float32(0.0), "last_return": stepped.metrics["last_return"]},
+            )
+            # The history is left out of the select (it would copy the whole buffer every step): the new entry
+            # goes to index t mod H of the old buffer, and after a reset (t = 0) `history.window` masks the rest.
+            out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh.replace(history=None),
+                               stepped.replace(history=None))
+        else:
+            out = stepped
         if alpha is not None and jnp.ndim(alpha) == 1:  # a schedule: the next step's α, in e_t too
             out = self.with_alpha(out, alpha_at(alpha, out.t))
         return out.replace(history=Hist.write(state.history, out.t, Hist.entry(out.obs, out.last_ap)))

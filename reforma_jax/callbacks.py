@@ -4,6 +4,9 @@ The loop (`train._drive`) only runs chunks and stops on Ctrl-C; everything else 
 TensorBoard scalars, the deterministic evaluations, the checkpoints, the progress bar, the learning curve and a
 user's own `progress_fn(phase, row)`. Each callback sees the phase's `PhaseLog` (what has been recorded so far) and
 each finished `Chunk`; none of them touches the device except the evaluation and the checkpoint.
+
+Several processes (`jax.distributed`): every process runs the evaluation and the checkpoints (collectives); the
+callbacks that only write files (metrics, curve, TensorBoard, progress bar, evals.json) run on process 0 alone.
 """
 
 from __future__ import annotations
@@ -100,10 +103,11 @@ class TensorBoard(Callback):
 
 class Evaluation(Callback):
     """Deterministic evaluations on the run's fixed episodes: every `every` chunks (0: none) and at the end, into
-    evals(.json); the last one is the phase's result (`PhaseLog.final_return`)."""
+    evals(.json) (unless `write` is off: the other processes of a multi-process run); the last one is the phase's
+    result (`PhaseLog.final_return`)."""
 
-    def __init__(self, evaluate: Callable[[Any], Any], every: int):
-        self.evaluate, self.every = evaluate, every
+    def __init__(self, evaluate: Callable[[Any], Any], every: int, write: bool = True):
+        self.evaluate, self.every, self.write = evaluate, every, write
 
     def _record(self, log: PhaseLog, chunks: int, ret: np.ndarray) -> None:
         log.evals.append({"env_steps": chunks * log.steps_per_chunk, "wall_s": time.perf_counter() - log.t_start,
@@ -121,11 +125,13 @@ class Evaluation(Callback):
         log.final_return = np.asarray(self.evaluate(carry)).mean(axis=1)  # [seeds]
         if not log.evals or log.evals[-1]["env_steps"] != log.chunks_done * log.steps_per_chunk:
             self._record(log, log.chunks_done, log.final_return)
-        runlog.write_json(log.files.evals, log.evals)
+        if self.write:
+            runlog.write_json(log.files.evals, log.evals)
 
 
 class Checkpoints(Callback):
-    """An orbax checkpoint of the whole carry every `every` chunks, at the phase's end and before a stop."""
+    """An orbax checkpoint of the whole carry every `every` chunks, at the phase's end and before a stop (several
+    processes: all of them save together, each its own shards; see reforma_jax/checkpoint.py)."""
 
     def __init__(self, every: int, config: dict[str, Any]):
         self.every, self.config = every, config

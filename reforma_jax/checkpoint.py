@@ -23,9 +23,16 @@ PRNG keys: raw ``jax.random.PRNGKey`` keys are plain uint32 arrays and need noth
 typed keys (``jax.random.key``) are stored as their ``key_data`` and re-wrapped with the recorded impl on
 restore, so the format does not depend on the installed Orbax supporting key dtypes.
 
-Scope: single process, arrays that are fully addressable from it (one GPU or CPU). Restored leaves take
-the kind and placement of the template's leaves (a ``jax.Array`` leaf comes back on its sharding; a
-``ShapeDtypeStruct`` without a sharding or a NumPy leaf comes back as NumPy; typed keys as jax arrays).
+Several processes (``jax.distributed``): every process calls :func:`save` and :func:`restore` alike, with
+global arrays; Orbax coordinates them (each process writes and reads its own shards, process 0 writes the
+JSON items and commits the step by the rename; barriers in between), so the checkpoint directory must be on a
+filesystem that all processes share. The manifest's checksums are of the whole arrays (gathered across the
+processes), so a checkpoint is the same whatever the number of processes or devices that wrote it, and
+restores onto any other.
+
+Restored leaves take the kind and placement of the template's leaves (a ``jax.Array`` leaf comes back on
+its sharding; a ``ShapeDtypeStruct`` without a sharding or a NumPy leaf comes back as NumPy; typed keys as
+jax arrays).
 Static (``pytree_node=False``) fields are not saved: they come from the template.
 """
 
@@ -45,6 +52,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+
+from reforma_jax.sharding import to_host
 
 __all__ = ["CheckpointError", "latest_step", "load_pytree", "restore", "save", "save_pytree"]
 
@@ -115,7 +124,7 @@ def _encode(tree: Any) -> tuple[Any, dict[str, Any]]:
     """Returns the tree Orbax should write and its manifest (computed from the host copy that is hashed)."""
     saveable = jax.tree.map(_to_saveable, tree)
     leaves = jax.tree.leaves(tree)
-    host = jax.device_get(jax.tree.leaves(saveable))
+    host = to_host(jax.tree.leaves(saveable))
     entries = []
     for path, leaf, data in zip(_paths(tree), leaves, host, strict=True):
         key_impl = _key_impl_name(leaf, path) if _is_typed_key(leaf) else None
@@ -179,7 +188,7 @@ def _decode(restored: Any, template: Any, saved: list[dict[str, Any]], where: st
         raise CheckpointError(f"restored {len(leaves)} leaves, manifest lists {len(saved)}, in {where}")
     empty = [math.prod(e["shape"]) == 0 for e in saved]
     leaves = [jnp.zeros(e["shape"], e["dtype"]) if z else leaf for leaf, e, z in zip(leaves, saved, empty, strict=True)]
-    host = jax.device_get(leaves)
+    host = to_host(leaves)
     bad = [e["path"] for e, data, z in zip(saved, host, empty, strict=True) if not z and _sha256(data) != e["sha256"]]
     if bad:
         raise CheckpointError(f"checkpoint data is corrupt (checksum mismatch) in {where}: {_listing(bad)}")

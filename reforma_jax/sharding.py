@@ -10,6 +10,12 @@ summation order). One device is the 1 × 1 mesh: the same code path.
 
 The mesh takes gcd(seeds, devices) devices on the seed axis (independent seeds need no communication) and the rest
 on the env axis; see `mesh_shape` and `check` for the divisibility rules.
+
+Several processes (`jax.distributed`, one per host or per GPU): the mesh spans the first `devices` local devices of
+every process, in process order, and the same programs run on every process (JAX's multi-controller SPMD). Every
+process builds the same initial carry, and `place` hands each device its slice of it; host reads of the sharded
+results go through `to_host`, which gathers across processes. With one process all of this is what it was:
+`jax.device_put` and `jax.device_get`.
 """
 
 from __future__ import annotations
@@ -50,17 +56,33 @@ def mesh_shape(seeds: int, devices: int) -> tuple[int, int]:
     return s, devices // s
 
 
-def make_mesh(cfg: Any, devices: int | None = None) -> Mesh:
-    """The ("seeds", "envs") mesh over the first `devices` local devices (None: all), checked against `cfg`."""
-    if jax.process_count() > 1:
-        raise ValueError(f"{jax.process_count()} processes (jax.distributed): multi-host training is not supported "
-                         "yet; the host loop reads metrics and checkpoints whole arrays from one process "
-                         "(docs/DECISIONS.md, 'Several devices')")
+def global_devices(devices: int | None) -> int:
+    """The mesh's device count: `--devices` local devices (`resolve_devices`) on each of the processes."""
+    return resolve_devices(devices) * jax.process_count()
+
+
+def mesh_devices(devices: int | None = None) -> list:
+    """The mesh's devices, in mesh order: the first `devices` local devices (None: all) of each process, process
+    by process (one process: `available_devices()[:devices]`)."""
     n = resolve_devices(devices)
-    shape = mesh_shape(cfg.seeds, n)
+    if jax.process_count() == 1:
+        return available_devices()[:n]
+    per = {p: sorted((d for d in jax.devices() if d.process_index == p), key=lambda d: d.id)
+           for p in range(jax.process_count())}
+    short = {p: len(ds) for p, ds in per.items() if len(ds) < n}
+    if short:
+        raise ValueError(f"devices = {n} local devices per process, but process(es) {short} have fewer")
+    return [d for p in range(jax.process_count()) for d in per[p][:n]]
+
+
+def make_mesh(cfg: Any, devices: int | None = None) -> Mesh:
+    """The ("seeds", "envs") mesh over the first `devices` local devices (None: all) of every process (one process
+    without `jax.distributed`), checked against `cfg`."""
+    devs = mesh_devices(devices)
+    shape = mesh_shape(cfg.seeds, len(devs))
     check(cfg, shape)
-    devs = np.asarray(available_devices()[:n], dtype=object).reshape(shape)
-    return Mesh(devs, (SEEDS, ENVS), axis_types=(AxisType.Auto, AxisType.Auto))
+    return Mesh(np.asarray(devs, dtype=object).reshape(shape), (SEEDS, ENVS),
+                axis_types=(AxisType.Auto, AxisType.Auto))
 
 
 def check(cfg: Any, shape: tuple[int, int]) -> None:
@@ -121,10 +143,79 @@ def carry_shardings(mesh: Mesh, carry: Any) -> Any:
 
 def place(mesh: Mesh, carry: Any) -> Any:
     """A copy of `carry` on its shardings (always a copy: the chunk donates its input, and the caller's arrays, e.g.
-    a restore template or an initial carry kept for comparison, must survive that)."""
-    return jax.device_put(carry, carry_shardings(mesh, carry), may_alias=False)
+    a restore template or an initial carry kept for comparison, must survive that). Several processes: each leaf
+    that this process holds whole (every process computes the same initial carry) becomes a global array of which
+    each process keeps its own devices' slices (`jax.make_array_from_process_local_data`); a leaf that is already
+    global (a restored checkpoint) is copied onto its sharding."""
+    shardings = carry_shardings(mesh, carry)
+    if jax.process_count() == 1:
+        return jax.device_put(carry, shardings, may_alias=False)
+
+    def one(x, s):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return jax.device_put(x, s, may_alias=False)
+        host = np.asarray(x)
+        return jax.make_array_from_process_local_data(s, host, host.shape)
+
+    return jax.tree.map(one, carry, shardings)
+
+
+def _addressable(x: Any) -> bool:
+    return not isinstance(x, jax.Array) or x.is_fully_addressable
+
+
+def to_host(tree: Any) -> Any:
+    """NumPy copies of a pytree's arrays: `jax.device_get` in one process; with several, arrays that span other
+    processes' devices are gathered (`multihost_utils.process_allgather`: a collective, so every process must call
+    this with the same tree) unless this process already holds a whole replica."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    def one(x):
+        if _addressable(x):
+            return np.asarray(jax.device_get(x))
+        if x.sharding.is_fully_replicated:
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+    return jax.tree.map(one, tree)
+
+
+def any_process(flag: bool) -> bool:
+    """Whether `flag` holds on any process (itself with one process): the processes of a run must agree on when to
+    stop, since every chunk, evaluation and checkpoint is a collective. Every process must call it."""
+    if jax.process_count() == 1:
+        return bool(flag)
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.asarray(flag, np.int32))))
+
+
+def barrier(name: str, timeout_s: int = 3600) -> None:
+    """Waits until every process has reached the barrier `name` (nothing with one process). It goes through the
+    coordination service (Orbax's `get_barrier_sync_fn`), which waits up to `timeout_s`: a collective gives up much
+    sooner (gloo, on CPU, after 30 s), so processes whose compilations end far apart meet here before running. Every
+    process must call it with the same names in the same order; a name may come back (a counter keeps them apart)."""
+    if jax.process_count() == 1:
+        return
+    import orbax.checkpoint as ocp
+
+    _barriers[name] = _barriers.get(name, 0) + 1
+    ocp.multihost.get_barrier_sync_fn()(key=f"reforma_jax/{name}/{_barriers[name]}", timeout_ms=timeout_s * 1000)
+
+
+_barriers: dict[str, int] = {}
+
+
+def is_primary() -> bool:
+    """Process 0 (the only one with one process): the one that writes the run's files."""
+    return jax.process_index() == 0
 
 
 def describe(mesh: Mesh) -> dict[str, Any]:
-    return {"devices": int(mesh.devices.size), "seed_shards": int(mesh.shape[SEEDS]),
-            "env_shards": int(mesh.shape[ENVS]), "device_kind": mesh.devices.flat[0].device_kind}
+    out = {"devices": int(mesh.devices.size), "seed_shards": int(mesh.shape[SEEDS]),
+           "env_shards": int(mesh.shape[ENVS]), "device_kind": mesh.devices.flat[0].device_kind}
+    if jax.process_count() > 1:
+        out["processes"] = jax.process_count()
+    return out

@@ -289,11 +289,16 @@ def _callbacks(cfg: TrainConfig, name: str, evaluate: Any, opts: dict[str, Any])
              "phase2": "phase 2 env steps/seed"}[name]
     title = f"{cfg.task} / {cfg.method} / {cfg.controller}, {cfg.seeds} seed(s)" + (
         ", phase 2 (ρ; policy acts with ẑ)" if name == "phase2" else "")
-    out: list[cb.Callback] = [cb.MetricsFile()]
+    # Several processes: all of them evaluate and checkpoint (collectives), only process 0 writes the run's files
+    primary = shd.is_primary()
+    out: list[cb.Callback] = [cb.MetricsFile()] if primary else []
     if opts["writer"] is not None:
         out.append(cb.TensorBoard(opts["writer"]))
-    out += [cb.Evaluation(evaluate, cfg.eval_every), cb.Checkpoints(cfg.checkpoint_every, cfg.to_dict()),
-            cb.Progress(opts["progress"], label, cfg.seeds), cb.Curve(title)]
+    out += [cb.Evaluation(evaluate, cfg.eval_every, write=primary),
+            cb.Checkpoints(cfg.checkpoint_every, cfg.to_dict()),
+            cb.Progress(opts["progress"] and primary, label, cfg.seeds)]
+    if primary:
+        out.append(cb.Curve(title))
     if opts["progress_fn"] is not None:
         out.append(cb.ProgressFn(opts["progress_fn"]))
     return out
@@ -305,12 +310,17 @@ def _drive(cfg: TrainConfig, name: str, program: Trainer, carry: Any, files: Any
     """Run one phase's chunks from the carry's iteration to the end, or to a Ctrl-C (or `max_chunks`, for tests);
     the callbacks log, evaluate, checkpoint and plot."""
     compiled, eval_all, compile_s = _compiled(program, carry)
-    done_iters = int(np.asarray(carry.iteration)[0])
+    if jax.process_count() > 1:  # the evaluation compiled now too, then all processes start together
+        t0 = time.perf_counter()
+        eval_all = eval_all.lower(carry, eval_keys).compile()
+        shd.barrier("compiled")
+        compile_s += time.perf_counter() - t0
+    done_iters = int(np.asarray(shd.to_host(carry.iteration))[0])
     log = cb.PhaseLog(name=name, files=files, start_chunk=done_iters // cfg.iters_per_chunk, num_chunks=num_chunks,
                       iters_per_chunk=cfg.iters_per_chunk, steps_per_iter=cfg.steps_per_iter, t_start=t_start,
                       compile_s=compile_s)
     log.chunks_done = log.start_chunk
-    callbacks = _callbacks(cfg, name, lambda c: eval_all(c, eval_keys), opts)
+    callbacks = _callbacks(cfg, name, lambda c: shd.to_host(eval_all(c, eval_keys)), opts)
     for f in callbacks:
         f.begin(log)
     interrupted = False
@@ -318,15 +328,16 @@ def _drive(cfg: TrainConfig, name: str, program: Trainer, carry: Any, files: Any
         for c in range(log.start_chunk, num_chunks):
             t0 = time.perf_counter()
             carry, m = compiled(carry)
-            m = jax.device_get(m)  # the one host round-trip of a chunk
+            m = shd.to_host(m)  # the one host round-trip of a chunk (several processes: gathered)
             dt = time.perf_counter() - t0
             log.train_s += dt
             log.chunks_done = c + 1
             rows = _rows(cfg, log, c, m)
             log.rows += rows
             # max_chunks interrupts a phase only before its end; a Ctrl-C always stops (also before phase 2)
-            stop = intr.requested or (max_chunks is not None and c + 1 - log.start_chunk >= max_chunks
-                                      and c + 1 < num_chunks)
+            requested = shd.any_process(intr.requested)  # several processes: a Ctrl-C to any stops them all
+            stop = requested or (max_chunks is not None and c + 1 - log.start_chunk >= max_chunks
+                                 and c + 1 < num_chunks)
             chunk = cb.Chunk(index=c + 1, carry=carry, metrics=m, rows=rows, seconds=dt, stop=stop)
             for f in callbacks:
                 f.chunk(log, chunk)
@@ -363,8 +374,11 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     whichever phase was running. `max_chunks` stops early (for tests: an interrupted run), checkpointing as a Ctrl-C
     would. `devices`: how many local devices share the work (default all; the result does not depend on it beyond
     float summation order, and a run may resume on another count). `progress_fn(phase, row)`: called with the last
-    metrics row of every chunk."""
+    metrics row of every chunk. After `jax.distributed.initialize()` every process calls `run` alike: the mesh spans
+    `devices` local devices of each, and only process 0 writes the run directory's files (the checkpoints are
+    written by all of them together, through Orbax: the run directory must be on a filesystem they share)."""
     rd = rundir.RunDir(run_dir)
+    primary = shd.is_primary()
     mesh = shd.make_mesh(cfg, devices)  # validates the count and the divisibility rules before anything is written
     t_start = time.perf_counter()
     seed_keys = seed_keys_for(cfg)
@@ -373,12 +387,14 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
         if checkpoint.latest_step(p1.checkpoints) is None:
             raise checkpoint.CheckpointError(f"--resume: {p1.checkpoints} holds no checkpoint")
     else:
-        rd.path.mkdir(parents=True, exist_ok=True)
+        if primary:
+            rd.path.mkdir(parents=True, exist_ok=True)
         if checkpoint.latest_step(p1.checkpoints) is not None:
             raise checkpoint.CheckpointError(f"{rd.path} already holds a run; use --resume {rd.path} or another --out")
-    runlog.write_json(rd.config, cfg.to_dict())
-    runlog.write_json(rd.versions, versions())
-    writer = runlog.tb_writer(rd.path) if tensorboard else None
+    if primary:
+        runlog.write_json(rd.config, cfg.to_dict())
+        runlog.write_json(rd.versions, versions())
+    writer = runlog.tb_writer(rd.path) if tensorboard and primary else None
     kw = dict(max_chunks=max_chunks, eval_keys=eval_keys_for(cfg), t_start=t_start,
               opts={"writer": writer, "progress": progress, "progress_fn": progress_fn})
 
@@ -394,7 +410,8 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     interrupted = not in_phase2 and summary["phase1"]["interrupted"]
     if cfg.has_adaptation and not interrupted:
         adapter = make_adapt(cfg, mesh)
-        carry2 = shd.place(mesh, adapter.init_seeds(carry, jax.vmap(jax.random.fold_in, in_axes=(0, None))(
+        phase1 = carry if jax.process_count() == 1 else shd.to_host(carry)  # phase 2's init is per process
+        carry2 = shd.place(mesh, adapter.init_seeds(phase1, jax.vmap(jax.random.fold_in, in_axes=(0, None))(
             seed_keys, 2)))
         if in_phase2:
             carry2 = shd.place(mesh, _restore(p2.checkpoints, carry2, cfg))
@@ -408,7 +425,9 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
         writer.close()
     final = summary["phase2" if "phase2" in summary else "phase1"]
     deployed = "phase2" in summary or not cfg.has_adaptation  # a policy with ρ deploys only after phase 2
-    if deployed:
+    if deployed and jax.process_count() > 1:
+        policies = shd.to_host(policies)  # a collective: before process 0 writes alone
+    if deployed and primary:
         meta = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller, "config": cfg.to_dict()}
         for i in range(cfg.seeds):
             pol.export_policy(rd.policy(i), index(policies, i), {**meta, "seed_index": i})
@@ -431,7 +450,8 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     done = sum(summary[p]["env_steps_per_seed"] - summary[p]["resumed_from_iteration"] * cfg.steps_per_iter
                for p in ("phase1", "phase2") if p in summary)
     summary["env_steps_per_s"] = done * cfg.seeds / max(summary["train_s"], 1e-9)
-    runlog.write_json(rd.summary, summary)
+    if primary:
+        runlog.write_json(rd.summary, summary)
     return summary
 
 
@@ -456,19 +476,44 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. --set lr=1e-3 --set unroll=16 --set task.ctrl_hz=30")
     p.add_argument("--devices", type=int, default=None,
-                   help="local devices (GPUs) to shard the env batch over (default: all); may differ on --resume")
+                   help="local devices (GPUs) of each process to shard the env batch over (default: all); may "
+                        "differ on --resume")
     p.add_argument("--distributed", action="store_true",
-                   help="call jax.distributed.initialize() first (multi-process launch; see docs/DECISIONS.md)")
+                   help="several processes (hosts): call jax.distributed.initialize() first, which detects SLURM, "
+                        "Open MPI, ... (README, 'Several hosts')")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="with --distributed: process 0's address (else detected, or $JAX_COORDINATOR_ADDRESS)")
+    p.add_argument("--num-processes", type=int, default=None, help="with --distributed: the number of processes")
+    p.add_argument("--process-id", type=int, default=None, help="with --distributed: this process's index")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars (tensorboardX)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
+def launch_error(coordinator_address: str | None, num_processes: int | None, process_id: int | None) -> str | None:
+    """What is wrong with `--coordinator`, `--num-processes`, `--process-id` (None: nothing)."""
+    if coordinator_address is not None:
+        host, _, port = coordinator_address.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            return f"--coordinator must be HOST:PORT (port 1-65535), got {coordinator_address!r}"
+    if num_processes is not None and num_processes < 1:
+        return f"--num-processes must be >= 1, got {num_processes}"
+    if process_id is not None and (process_id < 0 or (num_processes is not None and process_id >= num_processes)):
+        return f"--process-id must be in 0 .. num-processes - 1, got {process_id} (num-processes {num_processes})"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.distributed:
-        jax.distributed.initialize()  # cluster auto-detection (SLURM, Open MPI, ...) or JAX_COORDINATOR_ADDRESS etc.
+    launch = {"coordinator_address": args.coordinator, "num_processes": args.num_processes,
+              "process_id": args.process_id}
+    if any(v is not None for v in launch.values()) and not args.distributed:
+        parser.error("--coordinator, --num-processes and --process-id go with --distributed")
+    if (why := launch_error(**launch)) is not None:
+        parser.error(why)
+    if args.distributed:  # what is not given is detected (SLURM, Open MPI, ...; $JAX_COORDINATOR_ADDRESS)
+        jax.distributed.initialize(**{k: v for k, v in launch.items() if v is not None})
     given = {"method": args.method, "seeds": args.seeds, "seed": args.seed, "num_envs": args.num_envs,
              "controller": args.controller, "herd_size": args.herd_size, "worst_k": args.worst_k,
              "alpha": args.alpha}
@@ -500,7 +545,7 @@ def main(argv: list[str] | None = None) -> int:
             cfg = TrainConfig.from_dict(saved)
         else:
             preset = auto_preset() if args.preset == "auto" else args.preset
-            env_shards = shd.mesh_shape(int(overrides.get("seeds", 1)), shd.resolve_devices(args.devices))[1]
+            env_shards = shd.mesh_shape(int(overrides.get("seeds", 1)), shd.global_devices(args.devices))[1]
             cfg = build_config(preset, {"method": methods.DEFAULT, **overrides}, env_shards=env_shards)
             run_dir = Path(args.out or f"runs/{cfg.task}-{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}")
     except (ValueError, TypeError) as e:
@@ -509,11 +554,13 @@ def main(argv: list[str] | None = None) -> int:
         mesh = shd.make_mesh(cfg, args.devices)
     except ValueError as e:
         parser.error(str(e))
-    print(f"reforma_jax: {cfg.task} / {cfg.method} / {cfg.controller}: {cfg.seeds} seed(s) x {cfg.num_envs} envs, "
+    procs = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    say = functools.partial(print, flush=True) if shd.is_primary() else lambda *a, **k: None
+    say(f"reforma_jax: {cfg.task} / {cfg.method} / {cfg.controller}: {cfg.seeds} seed(s) x {cfg.num_envs} envs, "
           f"{cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,} env steps/seed"
           + (f" + {cfg.adapt_iters * cfg.steps_per_iter:,} in phase 2 (ρ)" if cfg.has_adaptation else "") + " on "
-          f"{mesh.devices.size} x {mesh.devices.flat[0].device_kind} (seed shards x env shards "
-          f"{mesh.shape[shd.SEEDS]} x {mesh.shape[shd.ENVS]}) -> {run_dir}", flush=True)
+          f"{mesh.devices.size} x {mesh.devices.flat[0].device_kind}{procs} (seed shards x env shards "
+          f"{mesh.shape[shd.SEEDS]} x {mesh.shape[shd.ENVS]}) -> {run_dir}")
     try:
         s = run(cfg, run_dir, resume=bool(args.resume), progress=not args.no_progress, tensorboard=args.tensorboard,
                 devices=args.devices)
@@ -521,10 +568,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     status = "interrupted, checkpoint saved; resume with --resume " + str(run_dir) if s["interrupted"] else "done"
-    print(f"{cfg.task}/{cfg.method}: normalized return {s['normalized_return_mean']:.3f} ± "
+    say(f"{cfg.task}/{cfg.method}: normalized return {s['normalized_return_mean']:.3f} ± "
           f"{s['normalized_return_std']:.3f} ({cfg.seeds} seed(s), {cfg.eval_episodes} deterministic episodes); "
           f"wall {s['wall_s']:.1f} s (compile {s['compile_s']:.1f} s), {s['env_steps_per_s']:.3g} env steps/s; "
-          f"{status}", flush=True)
+          f"{status}")
     return 130 if s["interrupted"] else 0
 
 

@@ -14,24 +14,26 @@ from __future__ import annotations
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from reforma_jax.sim import params as P
 
 CONTROLLER_MODES = ("parity", "cascade")
 
-# DSLPIDControl constants (identical in gym-pybullet-drones paper/master/main).
-P_FOR = jnp.array([0.4, 0.4, 1.25])
-I_FOR = jnp.array([0.05, 0.05, 0.05])
-D_FOR = jnp.array([0.2, 0.2, 0.5])
-P_TOR = jnp.array([70000.0, 70000.0, 60000.0])
-I_TOR = jnp.array([0.0, 0.0, 500.0])
-D_TOR = jnp.array([20000.0, 20000.0, 12000.0])
+# DSLPIDControl constants (identical in gym-pybullet-drones paper/master/main). NumPy, not jnp: importing the package
+# must not start JAX's backend, since `jax.distributed.initialize()` has to come first.
+P_FOR = np.array([0.4, 0.4, 1.25], np.float32)
+I_FOR = np.array([0.05, 0.05, 0.05], np.float32)
+D_FOR = np.array([0.2, 0.2, 0.5], np.float32)
+P_TOR = np.array([70000.0, 70000.0, 60000.0], np.float32)
+I_TOR = np.array([0.0, 0.0, 500.0], np.float32)
+D_TOR = np.array([20000.0, 20000.0, 12000.0], np.float32)
 PWM2RPM_SCALE = 0.2685
 PWM2RPM_CONST = 4070.3
 MIN_PWM = 20000.0
 MAX_PWM = 65535.0
 TORQUE_CLIP = 3200.0
-MIXER = jnp.array([[-0.5, -0.5, -1.0], [-0.5, 0.5, 1.0], [0.5, 0.5, -1.0], [0.5, -0.5, 1.0]])  # CF2X, main
+MIXER = np.array([[-0.5, -0.5, -1.0], [-0.5, 0.5, 1.0], [0.5, 0.5, -1.0], [0.5, -0.5, 1.0]], np.float32)  # CF2X, main
 MIN_RPM = PWM2RPM_SCALE * MIN_PWM + PWM2RPM_CONST  # 9440.3
 MAX_CTRL_RPM = PWM2RPM_SCALE * MAX_PWM + PWM2RPM_CONST  # 21666.45
 

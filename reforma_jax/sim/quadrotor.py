@@ -66,12 +66,18 @@ def load_mj_model(physics_hz: int = 240) -> mujoco.MjModel:
     return m
 
 
+def mjx_device() -> jax.Device | None:
+    """Where MJX puts models and data: its default (None: `jax.devices()[0]`) with one process; with several
+    (`jax.distributed`) this process's first device, since `jax.devices()[0]` belongs to process 0."""
+    return None if jax.process_count() == 1 else jax.local_devices()[0]
+
+
 @functools.cache
 def load_mjx_model(physics_hz: int = 240) -> mjx.Model:
     """The MJX model (cached). Built eagerly even when first asked for inside a trace, so the cache holds
     concrete arrays, never tracers."""
     with jax.ensure_compile_time_eval():
-        return mjx.put_model(load_mj_model(physics_hz))
+        return mjx.put_model(load_mj_model(physics_hz), device=mjx_device())
 
 
 def drone_body_id() -> int:
@@ -168,6 +174,6 @@ def fly(
 def init_data(mx: mjx.Model, pos: jax.Array, quat: jax.Array | None = None) -> mjx.Data:
     """MJX data at rest at `pos` (identity attitude unless `quat` is given)."""
     quat = jnp.array([1.0, 0.0, 0.0, 0.0]) if quat is None else quat
-    data = mjx.make_data(mx)
+    data = mjx.make_data(mx, device=mjx_device())
     return data.replace(qpos=jnp.concatenate([pos, quat]).astype(data.qpos.dtype),
                         qvel=jnp.zeros_like(data.qvel))

@@ -120,7 +120,7 @@ class Env:
     def __init__(self, cfg: TaskConfig):
         self.cfg = cfg
         self.mx = Q.load_mjx_model(cfg.sim.physics_hz)
-        self.data0 = mjx.make_data(self.mx)
+        self.data0 = mjx.make_data(self.mx, device=Q.mjx_device())
         self.target = jnp.asarray(cfg.target, jnp.float32)
         self.gate = G.gate_geometry() if cfg.gate else None
         self.reward_fn = REWARDS[cfg.reward]

@@ -44,7 +44,9 @@ def main() -> int:
             continue
         try:
             code = train.main(json.loads(line))
-        except BaseException:  # noqa: BLE001 (any failure, SystemExit from argparse included)
+        except SystemExit as e:  # argparse's errors (2)
+            code = e.code if isinstance(e.code, int) else 1
+        except BaseException:  # noqa: BLE001 (any other failure)
             traceback.print_exc()
             code = 1
         print(f"WORKER rc={code}", flush=True)

@@ -112,6 +112,21 @@ def test_children_are_killed_when_one_fails(tmp_path):
     assert sleeper.returncode == -signal.SIGKILL and time.monotonic() - t0 < 30
 
 
+def test_a_failing_process_stops_the_run(tmp_path, children):
+    """A real 2-process launch in which process 1 fails after `jax.distributed.initialize()` (asks for more local
+    devices than it has): it exits at once with its error, and the harness ends process 0 instead of waiting."""
+    port = _free_port()
+    launch = ["--distributed", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--out", str(tmp_path)]
+    for i, devices in enumerate(["2", "3"]):
+        children.start(f"proc{i}", 2, [*TINY, "--devices", devices, *launch, "--process-id", str(i)])
+        children.send(f"proc{i}", close=True)
+    t0 = time.monotonic()
+    with pytest.raises(pytest.fail.Exception, match=r"exited \{'proc1': 2\}"):
+        children.wait(["proc0", "proc1"], deadline=t0 + 300)
+    assert "devices = 3 but only 2 local cpu device(s)" in children.log("proc1")
+    assert children.procs["proc0"].returncode == -signal.SIGKILL
+
+
 def test_launch_flags_are_checked(capsys):
     """Bad launch flags are refused before `jax.distributed.initialize()` would wait for peers."""
     assert train.launch_error("10.0.0.1:9876", 2, 1) is None and train.launch_error(None, None, None) is None

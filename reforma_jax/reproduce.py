@@ -258,7 +258,8 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
     fixed, learned = suite_conditions()
     c0 = ctx.controllers[0]
     if "train" in stages:
-        needed = dict(runs) if {"tables", "evaluate"} & set(stages) else {}
+        # the tables' runs, unless the other stages asked for need only some (--only fig3 / fig4)
+        needed = dict(runs) if {"tables", "evaluate"} & set(stages) or set(stages) <= {"train", "report"} else {}
         if "fig3" in stages:
             needed.update({(c0, t, m): run_of(ctx, c0, t, m) for t in ctx.tasks for m in fig3_methods()})
         if "fig4" in stages and "gate" in ctx.tasks:
@@ -524,6 +525,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, metavar="DIR", help="the result store and every artifact")
     ap.add_argument("--preset", default="auto", help=f"auto (gpu on a GPU, tiny on a CPU), {', '.join(PRESETS)}")
     ap.add_argument("--controllers", default="parity,cascade", help="parity, cascade or both (comma-separated)")
+    ap.add_argument("--tasks", default=None, help="hover, gate or both (default: both, or the task --only names)")
     ap.add_argument("--seeds", type=int, default=None, help="training seeds per method (default: the preset's)")
     ap.add_argument("--methods", default=None,
                     help="the methods of Tables II–III, comma-separated (default: every registered method; Fig. 3 "
@@ -552,6 +554,14 @@ def main(argv: list[str] | None = None) -> int:
         if bad or not controllers:
             raise ValueError(f"--controllers: unknown {bad or args.controllers!r}; valid: parity, cascade")
         stages, only_tasks = _stages(args.only)
+        if args.tasks is not None:
+            asked = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+            if not asked or set(asked) - set(TASKS):
+                bad = sorted(set(asked) - set(TASKS)) or args.tasks
+                raise ValueError(f"--tasks: unknown {bad!r}; valid: hover, gate")
+            only_tasks = tuple(t for t in TASKS if t in asked and (only_tasks is None or t in only_tasks))
+            if not only_tasks:
+                raise ValueError(f"--tasks {args.tasks} leaves no task that --only {args.only} makes")
         chosen = methods.names() if args.methods is None else tuple(
             dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
         for m in chosen:

@@ -60,18 +60,26 @@ def load_run(run_dir: str | Path) -> tuple[TrainConfig, Policy]:
     return cfg, stack([load_policy(f)[0] for f in rd.require_policies()])
 
 
-@functools.lru_cache(maxsize=16)
 def evaluation_env(task_cfg: tasks.TaskConfig, history_len: int) -> tasks.Env:
     """The task as evaluated: α from each condition (not a training range) and the history the policy reads;
-    neither changes the episodes' draws (memoized: one env per task and history, so its programs are reused)."""
-    return tasks.Env(dataclasses.replace(task_cfg, alpha_range=(0.0, 0.0), alpha_norm=1.0, history_len=history_len))
+    neither changes the episodes' draws. Runs of one task trained with different α ranges (every method) get one
+    env, so they share its compiled programs."""
+    return _env(dataclasses.replace(task_cfg, alpha_range=(0.0, 0.0), alpha_norm=1.0, history_len=history_len))
 
 
 @functools.lru_cache(maxsize=16)
+def _env(cfg: tasks.TaskConfig) -> tasks.Env:
+    return tasks.Env(cfg)
+
+
 def _programs(task_cfg: tasks.TaskConfig, history_len: int, episodes: int, seed: int):
-    """The evaluation env, its common episodes and the jitted, seed-vmapped clean evaluation (memoized: every run of
-    a table reuses them, and the disturbance is data, so no condition recompiles)."""
-    env = evaluation_env(task_cfg, history_len)
+    return _clean_programs(evaluation_env(task_cfg, history_len), episodes, seed)
+
+
+@functools.lru_cache(maxsize=16)
+def _clean_programs(env: tasks.Env, episodes: int, seed: int):
+    """The evaluation env, its common episodes and the jitted, seed-vmapped clean evaluation (memoized per env: every
+    run of a table reuses them, and the disturbance is data, so no condition recompiles)."""
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)  # common random numbers for every method
     clean = jax.jit(jax.vmap(lambda p, d: jnp.mean(rollout.episode_returns(env, act_fn(p), keys, d)),
                              in_axes=(0, None)))

@@ -16,3 +16,14 @@ jax.config.update("jax_compilation_cache_dir",
                   os.environ.get("REFORMA_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "reforma_jax_test_xla")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+# The slowest files first, measured on 2 cores (pytest --durations): the workers take files in collection order, so
+# the long ones start at once and the short ones fill in behind them.
+SLOWEST_FIRST = ("test_reproduce.py", "test_train.py", "test_rma.py", "test_herd.py", "test_envs.py", "test_tasks.py",
+                 "test_multiprocess.py", "test_sim.py", "test_evaluate.py", "test_methods.py", "test_notebooks.py",
+                 "test_packaging.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the order within a file stays

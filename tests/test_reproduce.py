@@ -1,14 +1,20 @@
-"""The one command (reforma_jax/reproduce.py), end to end on the tiny preset: both tasks on one controller, every
-method, Table IV and Figs. 3–4; every artifact is written, and a second run computes nothing."""
+"""The one command (reforma_jax/reproduce.py), end to end on the tiny preset: both tasks on one controller, Tables
+II–IV, Figs. 3–4 and the report; every artifact is written, and a second run computes nothing.
+
+Tables II–III run three of the six methods here (PPO, REFORMA, REFORMA-n: a memoryless policy, one with ρ and the
+ablation's pair, which is every kind of training and evaluation program): each other method costs the suite about a
+minute of compiling on 2 cores, and ROLAH's program is already built for Table IV. `--methods` is the only
+difference from the full tiny plan (`python -m reforma_jax.reproduce --out DIR --preset tiny --controllers parity`)."""
 
 import json
 import re
 
 import pytest
 
-from reforma_jax import methods, reproduce
+from reforma_jax import reproduce
 
-ARGS = ["--preset", "tiny", "--controllers", "parity", "--no-progress"]
+METHODS = ("ppo", "reforma", "reforma-n")
+ARGS = ["--preset", "tiny", "--controllers", "parity", "--methods", ",".join(METHODS), "--no-progress"]
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +30,7 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
         for ext in ("md", "json", "png"):
             assert (paper_dir / "tables" / f"{name}.{ext}").stat().st_size > 100, (name, ext)
         res = json.loads((paper_dir / "tables" / f"{name}.json").read_text())
-        assert [r["method"] for r in res["runs"]] == list(methods.names())
+        assert [r["method"] for r in res["runs"]] == list(METHODS)
         assert all(0.0 <= r["categories"]["overall"]["mean"] <= 1.0 for r in res["runs"])
         assert res["provenance"]["command"].startswith("python -m reforma_jax.reproduce")
     assert "| m | k |" in (paper_dir / "tables" / "table4_hover.md").read_text()

@@ -125,6 +125,14 @@ class Env:
         self.gate = G.gate_geometry() if cfg.gate else None
         self.reward_fn = REWARDS[cfg.reward]
 
+    # An env is its config (everything above follows from it): equal configs are one env to the memoized program
+    # builders (the learned attack, the trainers), so runs of one task share their compiled programs.
+    def __eq__(self, other: object) -> bool:
+        return type(other) is type(self) and other.cfg == self.cfg
+
+    def __hash__(self) -> int:
+        return hash((type(self), self.cfg))
+
     # --- reset ------------------------------------------------------------------------------------------
     def reset(self, key: jax.Array) -> EnvState:
         cfg = self.cfg

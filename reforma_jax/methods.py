@@ -85,6 +85,23 @@ def get(name: str) -> Method:
     return METHODS[name]
 
 
+def phase1_twin(name: str) -> str | None:
+    """The earlier method of the table whose phase 1 is this method's own (everything but phase 2's ρ agrees:
+    REFORMA-n → REFORMA), or None. Such a pair trains the same phase-1 program on the same seeds, so the second may
+    start phase 2 from the first's phase-1 checkpoint (`train.run(..., phase1_from=...)`)."""
+    spec = get(name)
+    if spec.adaptation is None:
+        return None
+    key = dataclasses.replace(spec, name="", summary="", adaptation="reforma")
+    for other in METHODS.values():
+        if other.name == name:
+            return None
+        if other.adaptation is not None and dataclasses.replace(other, name="", summary="",
+                                                                 adaptation="reforma") == key:
+            return other.name
+    return None
+
+
 def names() -> tuple[str, ...]:
     """The registered methods in table order (the paper's, then any added)."""
     return tuple(METHODS)

@@ -76,7 +76,7 @@ PRESETS = {
                   budget=AttackBudget(seeds=2, iterations=20, envs=256, select_episodes=64), table4_seeds=2),
     "tiny": Preset("tiny", "tiny", seeds=2, steps=1024, adapt_steps=256, episodes=8,
                    budget=AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2, select_episodes=8),
-                   train_overrides=(("task.episode_s", 1.0),), table4_grid=((5, "30%"), (10, "30%")), table4_seeds=2,
+                   train_overrides=(("task.episode_s", 1.0),), table4_grid=((10, "30%"),), table4_seeds=2,
                    fig3_multiples=(0.0, 1.0, 1.5), fig4_levels=(0.0, 0.5, 1.0), fig4_every=20,
                    fig4_episodes=(2, 4)),
 }
@@ -156,17 +156,24 @@ def _finished(d: Path) -> bool:
     return bool(s and s.get("deployed") and not s.get("interrupted"))
 
 
-def _train_estimate(ctx: Context, cfg: TrainConfig) -> float:
+def twin_dir(ctx: Context, cfg: TrainConfig) -> Path | None:
+    """The run whose phase 1 this run shares (`methods.phase1_twin`: REFORMA-n starts from REFORMA's), or None."""
+    twin = methods.phase1_twin(cfg.method)
+    return None if twin is None else run_dir(ctx, dataclasses.replace(cfg, method=twin))
+
+
+def _train_estimate(ctx: Context, cfg: TrainConfig, shared: bool = False) -> float:
     r = RATES["gpu" if ctx.backend != "cpu" else "cpu"]
     rate = r["ppo"] if not cfg.has_herd else r["rarl"] if cfg.herd_size == 1 else r["herd"]
     steps = cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter * cfg.seeds
-    t = steps / rate + r["compile"]
+    t = 0.0 if shared else steps / rate + r["compile"]
     if cfg.has_adaptation:
         t += cfg.adapt_iters * cfg.steps_per_iter * cfg.seeds / r["phase2"] + r["compile"]
     return t
 
 
-def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train") -> Unit:
+def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train", twin: Path | None = None) -> Unit:
+    """`twin`: the run dir of this run's phase-1 twin, trained earlier in the plan: phase 2 starts from its phase 1."""
     from reforma_jax import checkpoint, train
 
     d, label = run_dir(ctx, cfg), run_label(cfg)
@@ -179,12 +186,13 @@ def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train") -> Unit:
             done[phase] = row["iteration"]
             progress((done["phase1"] + done["phase2"]) / total)
 
-        resume = checkpoint.latest_step(RunDir(d).phase("phase1").checkpoints) is not None
-        s = train.run(cfg, d, resume=resume, progress=False, progress_fn=on_chunk, deadline=ctx.deadline)
+        own = RunDir(d).phase("phase1" if twin is None else "phase2").checkpoints
+        s = train.run(cfg, d, resume=checkpoint.latest_step(own) is not None, progress=False, progress_fn=on_chunk,
+                      deadline=ctx.deadline, phase1_from=twin)
         if s["interrupted"]:
             raise Stopped(f"training {label} stopped at a checkpoint")
 
-    return Unit(stage, label, _train_estimate(ctx, cfg), lambda: _finished(d), run)
+    return Unit(stage, label, _train_estimate(ctx, cfg, shared=twin is not None), lambda: _finished(d), run)
 
 
 def run_of(ctx: Context, controller: str, task: str, method: str) -> tuple[TrainConfig, Path]:
@@ -264,7 +272,10 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
             needed.update({(c0, t, m): run_of(ctx, c0, t, m) for t in ctx.tasks for m in fig3_methods()})
         if "fig4" in stages and "gate" in ctx.tasks:
             needed[(c0, "gate", "reforma")] = run_of(ctx, c0, "gate", "reforma")
-        units += [train_unit(ctx, cfg) for cfg, _ in needed.values()]
+        planned = {d for _, d in needed.values()}
+        # a run whose phase-1 twin is trained earlier in the plan starts phase 2 from it (REFORMA-n from REFORMA)
+        units += [train_unit(ctx, cfg, twin=t if (t := twin_dir(ctx, cfg)) in planned else None)
+                  for cfg, _ in needed.values()]
     if "evaluate" in stages:
         units += [eval_unit(ctx, cfg, d, f"{'-'.join(k)}", fixed, learned, "evaluate") for k, (cfg, d) in runs.items()]
     if "tables" in stages:
@@ -509,11 +520,11 @@ def _stages(only: str | None) -> tuple[tuple[str, ...], tuple[str, ...] | None]:
     stages: list[str] = []
     tasks: set[str] = set()
     for item in (x.strip() for x in only.split(",") if x.strip()):
-        if item in STAGES:
-            stages.append(item)
-        elif item in ONLY:
+        if item in ONLY:  # before STAGES: fig3 and fig4 name a stage and an artifact, which needs its runs
             stages += ONLY[item]
             tasks |= {"hover"} if item == "table2" else {"gate"} if item == "table3" else set()
+        elif item in STAGES:
+            stages.append(item)
         else:
             raise ValueError(f"--only: unknown stage or artifact {item!r}; valid: {', '.join((*STAGES, *ONLY))}")
     return tuple(s for s in STAGES if s in stages or s == "report"), tuple(sorted(tasks)) or None
@@ -566,6 +577,7 @@ def main(argv: list[str] | None = None) -> int:
             dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
         for m in chosen:
             methods.get(m)  # an unknown name is a clear error
+        chosen = tuple(m for m in methods.names() if m in chosen)  # the table's order (a phase-1 twin comes first)
         if not chosen:
             raise ValueError("--methods: no method given")
         if args.time_limit is not None and args.time_limit <= 0:

@@ -368,9 +368,31 @@ def eval_keys_for(cfg: TrainConfig) -> jax.Array:
     return jax.random.split(prng.stream(jax.random.PRNGKey(cfg.seed), "train/eval-episodes"), cfg.eval_episodes)
 
 
+# config entries that only phase 2 reads: a run may share phase 1 with a run that differs in these and the method
+PHASE2_KEYS = ("method", "adapt_steps", "adapt_lr")
+
+
+def _phase1_source(cfg: TrainConfig, run_dir: str | Path) -> tuple[rundir.RunDir, TrainConfig]:
+    """The run whose finished phase 1 `cfg` starts phase 2 from; a clear error unless it is that run's twin."""
+    src, src_cfg = rundir.open_run(run_dir)
+    if methods.phase1_twin(cfg.method) != src_cfg.method:
+        raise ValueError(f"phase1_from: a {cfg.method} run cannot share the phase 1 of a {src_cfg.method} run "
+                         f"({src.path}); its phase-1 twin is {methods.phase1_twin(cfg.method)}")
+    a, b = cfg.to_dict(), src_cfg.to_dict()
+    diff = sorted(k for k in a.keys() | b.keys() if k not in PHASE2_KEYS and a.get(k) != b.get(k))
+    if diff:
+        raise ValueError(f"phase1_from: {src.path} differs from this run in {', '.join(diff)}: "
+                         + "; ".join(f"{k} {b.get(k)!r} there, {a.get(k)!r} here" for k in diff[:3]))
+    final = cfg.num_chunks * cfg.iters_per_chunk
+    if checkpoint.latest_step(src.phase("phase1").checkpoints) != final:
+        raise checkpoint.CheckpointError(f"phase1_from: {src.path} has not finished phase 1 (iteration {final})")
+    return src, src_cfg
+
+
 def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress: bool = True,
         tensorboard: bool = False, max_chunks: int | None = None, devices: int | None = None,
-        progress_fn: Any = None, deadline: float | None = None) -> dict[str, Any]:
+        progress_fn: Any = None, deadline: float | None = None,
+        phase1_from: str | Path | None = None) -> dict[str, Any]:
     """Train (or continue) the run in `run_dir` through its method's phases; returns the summary. A resume continues
     whichever phase was running. `max_chunks` stops early (for tests: an interrupted run), checkpointing as a Ctrl-C
     would. `devices`: how many local devices share the work (default all; the result does not depend on it beyond
@@ -378,20 +400,26 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     metrics row of every chunk. `deadline` (a time.perf_counter() value): stop at the first chunk past it, with a
     checkpoint, as a Ctrl-C would. After `jax.distributed.initialize()` every process calls `run` alike: the mesh
     spans `devices` local devices of each, and only process 0 writes the run directory's files (the checkpoints are
-    written by all of them together, through Orbax: the run directory must be on a filesystem they share)."""
+    written by all of them together, through Orbax: the run directory must be on a filesystem they share).
+    `phase1_from`: the run directory of this run's phase-1 twin (`methods.phase1_twin`: REFORMA for REFORMA-n), same
+    config but for phase 2: phase 1 is not trained again but restored from its final checkpoint there (DESIGN §7:
+    the pair shares phase 1), and the summary's phase 1 is that run's, with `shared_from`."""
     rd = rundir.RunDir(run_dir)
     primary = shd.is_primary()
     mesh = shd.make_mesh(cfg, devices)  # validates the count and the divisibility rules before anything is written
     t_start = time.perf_counter()
     seed_keys = seed_keys_for(cfg)
     p1, p2 = rd.phase("phase1"), rd.phase("phase2")
+    src_rd, src_cfg = (rd, cfg) if phase1_from is None else _phase1_source(cfg, phase1_from)
+    p1_src = src_rd.phase("phase1")
+    own = p2 if phase1_from is not None else p1  # the first checkpoints this run writes itself
     if resume:
-        if checkpoint.latest_step(p1.checkpoints) is None:
-            raise checkpoint.CheckpointError(f"--resume: {p1.checkpoints} holds no checkpoint")
+        if checkpoint.latest_step(own.checkpoints) is None:
+            raise checkpoint.CheckpointError(f"--resume: {own.checkpoints} holds no checkpoint")
     else:
         if primary:
             rd.path.mkdir(parents=True, exist_ok=True)
-        if checkpoint.latest_step(p1.checkpoints) is not None:
+        if checkpoint.latest_step(own.checkpoints) is not None:
             raise checkpoint.CheckpointError(f"{rd.path} already holds a run; use --resume {rd.path} or another --out")
     if primary:
         runlog.write_json(rd.config, cfg.to_dict())
@@ -405,9 +433,15 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     in_phase2 = cfg.has_adaptation and checkpoint.latest_step(p2.checkpoints) is not None
     summary: dict[str, Any] = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller,
                                "seeds": cfg.seeds, "eval_episodes": cfg.eval_episodes, "mesh": shd.describe(mesh)}
-    if resume:  # restored onto the template's shardings: a checkpoint of any device count resumes on this mesh
-        carry = shd.place(mesh, _restore(p1.checkpoints, carry, cfg))
-    if not in_phase2:
+    if resume or phase1_from is not None:  # onto the template's shardings: a checkpoint of any device count resumes
+        carry = shd.place(mesh, _restore(p1_src.checkpoints, carry, src_cfg))
+    if phase1_from is not None and not in_phase2:
+        # the twin's phase-1 record; none of its time or steps is this run's
+        summary["phase1"] = {**(src_rd.read_summary() or {}).get("phase1", {}), "interrupted": False,
+                             "compile_s": 0.0, "train_s": 0.0, "shared_from": str(src_rd.path),
+                             "env_steps_per_seed": cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter,
+                             "resumed_from_iteration": cfg.num_chunks * cfg.iters_per_chunk}
+    elif not in_phase2:
         carry, summary["phase1"] = _drive(cfg, "phase1", trainer, carry, p1, cfg.num_chunks, **kw)
     interrupted = not in_phase2 and summary["phase1"]["interrupted"]
     if cfg.has_adaptation and not interrupted:
@@ -440,7 +474,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
         "normalized_return_per_seed": per_seed.tolist(), "deployed": deployed,
         # phase 1's protagonist steps (from its last checkpoint when an earlier process finished phase 1)
         "env_steps_per_seed": summary["phase1"]["env_steps_per_seed"] if "phase1" in summary
-        else checkpoint.latest_step(p1.checkpoints) * cfg.steps_per_iter,
+        else checkpoint.latest_step(p1_src.checkpoints) * cfg.steps_per_iter,
         "adapt_env_steps_per_seed": summary["phase2"]["env_steps_per_seed"] if "phase2" in summary else 0,
         "wall_s": time.perf_counter() - t_start,
         "compile_s": sum(summary[p]["compile_s"] for p in ("phase1", "phase2") if p in summary),

@@ -1,26 +1,38 @@
 """The one command (reforma_jax/reproduce.py), end to end on the tiny preset: both tasks on one controller, Tables
 II–IV, Figs. 3–4 and the report; every artifact is written, and a second run computes nothing.
 
-Tables II–III run three of the six methods here (PPO, REFORMA, REFORMA-n: a memoryless policy, one with ρ and the
-ablation's pair, which is every kind of training and evaluation program): each other method costs the suite about a
-minute of compiling on 2 cores, and ROLAH's program is already built for Table IV. `--methods` is the only
-difference from the full tiny plan (`python -m reforma_jax.reproduce --out DIR --preset tiny --controllers parity`)."""
+Tables II–III run three of the six methods here (ROLAH, REFORMA, REFORMA-n: a memoryless policy and the two with
+ρ, so every kind of training and evaluation program, one primary comparison and the paired one): on 2 cores each
+further method costs the suite about a minute of compiling. Table IV's tiny grid is its ROLAH row, which is Table
+II's ROLAH run. `--methods` is the only difference from the full tiny plan (`python -m reforma_jax.reproduce --out
+DIR --preset tiny --controllers parity`)."""
 
 import json
+import os
 import re
+import subprocess
+import sys
 
+import jax
 import pytest
 
-from reforma_jax import reproduce
+from reforma_jax import checkpoint, reproduce, runlog
+from reforma_jax.rundir import RunDir
 
-METHODS = ("ppo", "reforma", "reforma-n")
+METHODS = ("rolah", "reforma", "reforma-n")
 ARGS = ["--preset", "tiny", "--controllers", "parity", "--methods", ",".join(METHODS), "--no-progress"]
 
 
 @pytest.fixture(scope="module")
 def paper_dir(tmp_path_factory):
+    """The first run, as a user types it, in a process of its own (the suite's compilation cache): a crash in native
+    code fails this test with the command's output instead of taking the test worker down."""
     out = tmp_path_factory.mktemp("paper")
-    assert reproduce.main(["--out", str(out), *ARGS]) == 0
+    env = {**os.environ, "REFORMA_JAX_XLA_CACHE": str(jax.config.jax_compilation_cache_dir), "PYTHONFAULTHANDLER": "1"}
+    p = subprocess.run([sys.executable, "-m", "reforma_jax.reproduce", "--out", str(out), *ARGS], env=env,
+                       capture_output=True, text=True, timeout=1800)
+    assert p.returncode == 0, f"exit {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-6000:]}"
+    assert re.search(r"done in \d+ s: [1-9]\d* unit\(s\) computed", p.stdout), p.stdout[-3000:]
     return out
 
 
@@ -40,12 +52,26 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
     report = (paper_dir / "report.md").read_text()
     assert "(paper)" in report and "](figures/fig3_alpha_sweep.png)" in report and "| stage | units |" in report
     timings = json.loads((paper_dir / "timings.json").read_text())
-    assert {k.split("/")[0] for k in timings} == {"train", "evaluate", "table4", "fig3", "fig4"}
+    # Table IV's tiny row is Table II's ROLAH run and its conditions a subset of the suite's: found, not computed
+    assert {k.split("/")[0] for k in timings} == {"train", "evaluate", "fig3", "fig4"}
 
     assert reproduce.main(["--out", str(paper_dir), *ARGS]) == 0
     out = capsys.readouterr().out
     assert re.search(r"\| all \| \d+ \| \| 0 \(0\.0 min\)", out), out  # the plan: nothing left to do
     assert re.search(r": 0 unit\(s\) computed, 0 new result\(s\) kept, [1-9]\d* found in the store", out), out
+
+
+def test_reforma_n_starts_phase_2_from_reforma_s_phase_1(paper_dir):
+    """DESIGN §7: the pair shares phase 1 (the same program on the same seeds: tests/test_rma.py), so the plan
+    trains it once; REFORMA-n's run records where its phase 1 comes from, and only its phase 2 is its own."""
+    for task in ("hover", "gate"):
+        rf, rn = (next((paper_dir / "runs").glob(f"parity-{task}-{m}-??????????")) for m in ("reforma", "reforma-n"))
+        s = RunDir(rn).read_summary()
+        assert s["phase1"]["shared_from"] == str(rf) and s["phase1"]["train_s"] == 0.0, task
+        assert s["phase1"]["return_per_seed"] == RunDir(rf).read_summary()["phase1"]["return_per_seed"], task
+        assert checkpoint.latest_step(RunDir(rn).phase("phase1").checkpoints) is None, task
+        p2 = [runlog.read_jsonl(RunDir(d).phase("phase2").metrics) for d in (rf, rn)]
+        assert len(p2[0]) == len(p2[1]) > 0 and [r["mse"] for r in p2[0]] != [r["mse"] for r in p2[1]], task
 
 
 def test_dry_run_and_only(paper_dir, tmp_path, capsys):

@@ -240,3 +240,28 @@ def test_phase2_acts_with_z_hat_from_rho():
     a, b, a_again = fly(carry), fly(louder), fly(carry)
     np.testing.assert_array_equal(a, a_again)  # the program is deterministic: the difference below is ρ's
     assert np.abs(a - b).max() > 1e-4
+
+
+def test_reforma_n_trains_reforma_s_phase_1_program_on_the_same_seeds():
+    """What lets REFORMA-n start phase 2 from REFORMA's phase-1 checkpoint (DESIGN §7, `train.run(phase1_from=)`):
+    the two configs build the same phase-1 program and the same seed keys."""
+    a, b = _rf(), _rf(method="reforma-n")
+    ta, tb = train.make_train(a), train.make_train(b)
+    carry = ta.init(train.seed_keys_for(a)[0])
+    assert str(jax.make_jaxpr(ta.chunk)(carry)) == str(jax.make_jaxpr(tb.chunk)(carry))
+    assert np.array_equal(train.seed_keys_for(a), train.seed_keys_for(b))
+
+
+def test_phase1_from_names_what_does_not_match(tmp_path):
+    def twin(name, cfg):
+        runlog.write_json(RunDir(tmp_path / name).config, cfg.to_dict())
+        return tmp_path / name
+
+    cfg = _rf(method="reforma-n")
+    with pytest.raises(ValueError, match="cannot share the phase 1 of a ppo run.*twin is reforma"):
+        train.run(cfg, tmp_path / "a", progress=False, phase1_from=twin("ppo", build_config("tiny", {"method": "ppo"})))
+    with pytest.raises(ValueError, match="differs from this run in seed: seed 3 there, 0 here"):
+        train.run(cfg, tmp_path / "b", progress=False, phase1_from=twin("seed", _rf(seed=3)))
+    with pytest.raises(checkpoint.CheckpointError, match="has not finished phase 1"):
+        train.run(cfg, tmp_path / "c", progress=False, phase1_from=twin("rf", _rf()))
+    assert not (tmp_path / "a").exists() and not (tmp_path / "c" / "checkpoints_phase2").exists()

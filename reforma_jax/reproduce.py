@@ -2,7 +2,8 @@
 
 A plan of stages over one result store in DIR (`reforma_jax.store`):
 
-  train     every method × task × controller, the seeds vmapped in one program per run (DIR/runs/)
+  train     every method × task × controller, the seeds vmapped in one program per run (DIR/runs/); REFORMA-n
+            starts phase 2 from REFORMA's phase 1 (the same program on the same seeds, trained once)
   evaluate  Tables II–III's 13 conditions on every run; a unit is one policy seed × condition
   tables    Tables II–III (DIR/tables/table2_hover*.md|json|png, table3_gate*…) beside the paper's values
   table4    ROLAH's herd size m × worst-k grid on hover: no disturbance, noiseX, learned α_train

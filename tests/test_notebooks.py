@@ -13,10 +13,11 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-from reforma_jax import checkpoint, train
+from reforma_jax import checkpoint, reproduce, train
 from reforma_jax.config import build_config
 from reforma_jax.policy import export_policy
 from reforma_jax.rundir import RunDir
+from reforma_jax.store import Store
 from reforma_jax.treeutil import index
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +40,22 @@ def tiny_reforma_run(tmp_path_factory):
     (d / "config.json").write_text(json.dumps(cfg.to_dict()))
     export_policy(RunDir(d).policy(0), index(train.deployment_policy(cfg, carry), 0),
                   {"task": cfg.task, "method": cfg.method, "seed_index": 0})
+    RunDir(d).summary.write_text(json.dumps({"deployed": True, "interrupted": False}))
     return d
+
+
+def test_the_reproduce_fig4_stage_on_a_gate_reforma_run(tiny_reforma_run, tmp_path):
+    """reproduce's fig4 stage (tests/test_reproduce.py runs the plan on hover): the figure and its data, kept in the
+    store under the policy's fingerprint, so a second call computes nothing."""
+    ctx = reproduce.Context(out=tmp_path, preset=reproduce.PRESETS["tiny"], controllers=("parity",),
+                            tasks=("gate",), store=Store(tmp_path / "store"), methods=("reforma",), backend="cpu")
+    assert reproduce._fig4_data(ctx, tiny_reforma_run, compute=False) is None
+    res = reproduce.write_fig4(ctx, tiny_reforma_run)
+    p = ctx.preset
+    assert len(res["z_hat"]) == len(p.fig4_levels) * p.fig4_every and len(res["z_hat"][0]) == 8
+    assert (tmp_path / "figures" / "fig4_latent_gate.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "figures" / "fig4_latent_gate.json").read_text())["task"] == "gate"
+    assert reproduce._fig4_data(ctx, tiny_reforma_run, compute=False)["z_hat"] == res["z_hat"]
 
 
 def _execute(name: str, env: dict[str, str], monkeypatch) -> nbformat.NotebookNode:

@@ -1,11 +1,14 @@
-"""The one command (reforma_jax/reproduce.py), end to end on the tiny preset: both tasks on one controller, Tables
-II–IV, Figs. 3–4 and the report; every artifact is written, and a second run computes nothing.
+"""The one command (reforma_jax/reproduce.py), end to end on the tiny preset and one controller: Tables II and IV,
+Fig. 3 and the report; every artifact is written, and a second run computes nothing.
 
-Tables II–III run three of the six methods here (ROLAH, REFORMA, REFORMA-n: a memoryless policy and the two with
-ρ, so every kind of training and evaluation program, one primary comparison and the paired one): on 2 cores each
-further method costs the suite about a minute of compiling. Table IV's tiny grid is its ROLAH row, which is Table
-II's ROLAH run. `--methods` is the only difference from the full tiny plan (`python -m reforma_jax.reproduce --out
-DIR --preset tiny --controllers parity`)."""
+Narrower than the full tiny plan (`python -m reforma_jax.reproduce --out DIR --preset tiny --controllers parity`)
+in two ways, both for the suite's time on 2 cores, where compiling is most of the cost (about a minute per program):
+- the hover task only (`--tasks hover`), so Table III and Fig. 4 (a gate figure) are not made here: Table III is
+  Table II's code on the other task, and the fig4 stage runs in tests/test_notebooks.py on a gate REFORMA run;
+- three of the six methods (ROLAH, REFORMA, REFORMA-n: a memoryless policy and the two with ρ, so every kind of
+  training and evaluation program, one primary comparison and the paired one). Table IV's tiny grid is its ROLAH
+  row, which is Table II's ROLAH run.
+"""
 
 import json
 import os
@@ -20,7 +23,8 @@ from reforma_jax import checkpoint, reproduce, runlog
 from reforma_jax.rundir import RunDir
 
 METHODS = ("rolah", "reforma", "reforma-n")
-ARGS = ["--preset", "tiny", "--controllers", "parity", "--methods", ",".join(METHODS), "--no-progress"]
+ARGS = ["--preset", "tiny", "--controllers", "parity", "--tasks", "hover", "--methods", ",".join(METHODS),
+        "--no-progress"]
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +42,7 @@ def paper_dir(tmp_path_factory):
 
 def test_every_artifact_and_nothing_twice(paper_dir, capsys):
     capsys.readouterr()
-    for name in ("table2_hover", "table3_gate"):
+    for name in ("table2_hover",):
         for ext in ("md", "json", "png"):
             assert (paper_dir / "tables" / f"{name}.{ext}").stat().st_size > 100, (name, ext)
         res = json.loads((paper_dir / "tables" / f"{name}.json").read_text())
@@ -46,14 +50,15 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
         assert all(0.0 <= r["categories"]["overall"]["mean"] <= 1.0 for r in res["runs"])
         assert res["provenance"]["command"].startswith("python -m reforma_jax.reproduce")
     assert "| m | k |" in (paper_dir / "tables" / "table4_hover.md").read_text()
-    for f in ("fig3_alpha_sweep.png", "fig3_alpha_sweep.json", "fig3_alpha_sweep.md", "fig4_latent_gate.png",
-              "fig4_latent_gate.json"):
+    for f in ("fig3_alpha_sweep.png", "fig3_alpha_sweep.json", "fig3_alpha_sweep.md"):
         assert (paper_dir / "figures" / f).stat().st_size > 100, f
+    assert not (paper_dir / "tables" / "table3_gate.md").exists()  # --tasks hover
+    assert not (paper_dir / "figures" / "fig4_latent_gate.png").exists()
     report = (paper_dir / "report.md").read_text()
     assert "(paper)" in report and "](figures/fig3_alpha_sweep.png)" in report and "| stage | units |" in report
     timings = json.loads((paper_dir / "timings.json").read_text())
     # Table IV's tiny row is Table II's ROLAH run and its conditions a subset of the suite's: found, not computed
-    assert {k.split("/")[0] for k in timings} == {"train", "evaluate", "fig3", "fig4"}
+    assert {k.split("/")[0] for k in timings} == {"train", "evaluate", "fig3"}
 
     assert reproduce.main(["--out", str(paper_dir), *ARGS]) == 0
     out = capsys.readouterr().out
@@ -64,7 +69,7 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
 def test_reforma_n_starts_phase_2_from_reforma_s_phase_1(paper_dir):
     """DESIGN §7: the pair shares phase 1 (the same program on the same seeds: tests/test_rma.py), so the plan
     trains it once; REFORMA-n's run records where its phase 1 comes from, and only its phase 2 is its own."""
-    for task in ("hover", "gate"):
+    for task in ("hover",):
         rf, rn = (next((paper_dir / "runs").glob(f"parity-{task}-{m}-??????????")) for m in ("reforma", "reforma-n"))
         s = RunDir(rn).read_summary()
         assert s["phase1"]["shared_from"] == str(rf) and s["phase1"]["train_s"] == 0.0, task

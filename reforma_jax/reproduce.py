@@ -18,7 +18,7 @@ estimated device time (from measured rates, or from DIR/timings.json once units 
 
     python -m reforma_jax.reproduce --out paper                 # the paper, GPU preset: 10 seeds, both controllers
     python -m reforma_jax.reproduce --out paper --only table2 --controllers parity
-    python -m reforma_jax.reproduce --out /tmp/tiny --preset tiny   # the whole plan on a CPU in minutes
+    python -m reforma_jax.reproduce --out /tmp/tiny --preset tiny --controllers parity   # 2-core CPU: about 18 min
 """
 
 from __future__ import annotations
@@ -82,12 +82,15 @@ PRESETS = {
                    fig4_episodes=(2, 4)),
 }
 
-# Rates for --dry-run's estimates before anything has run in DIR (then DIR/timings.json replaces them). GPU: one
-# NVIDIA H200, 10 vmapped seeds (BENCHMARKS.md, "Training cost per method" and "Evaluation cost"); CPU: 2 cores.
-RATES = {"gpu": {"ppo": 1.04e7, "rarl": 7.0e6, "herd": 5.2e6, "phase2": 1.36e6, "attack": 3.9e6, "compile": 30.0,
-                 "fixed": 1.0},
-         "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "phase2": 1.0e4, "attack": 5.0e4, "compile": 15.0,
-                 "fixed": 3.0}}
+# Rates for --dry-run's estimates before anything has run in DIR (then DIR/timings.json replaces them): env steps/s
+# of all seeds together per kind of training run, of the learned attack and of a clean evaluation; seconds to compile
+# a training phase ("compile") and one policy shape's evaluation programs ("eval_compile"). GPU: one NVIDIA H200, 10
+# vmapped seeds (BENCHMARKS.md, "Training cost per method" and "Evaluation cost"); CPU: 2 cores, the tiny plan
+# (BENCHMARKS.md, "Reproducing the paper"), where compiling is nearly all of it.
+RATES = {"gpu": {"ppo": 1.04e7, "rarl": 7.0e6, "herd": 5.2e6, "phase2": 1.36e6, "attack": 3.9e6, "eval": 1.0e7,
+                 "compile": 30.0, "eval_compile": 30.0},
+         "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "phase2": 1.0e4, "attack": 5.0e4, "eval": 5.0e4,
+                 "compile": 45.0, "eval_compile": 45.0}}
 
 
 @dataclasses.dataclass
@@ -124,6 +127,7 @@ class Context:
     backend: str
     deadline: float | None = None  # perf_counter() past which no unit starts and training stops at a chunk
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
+    counted: set = dataclasses.field(default_factory=set)  # evaluation program shapes the estimates have counted
 
     def check_time(self) -> None:
         if self.deadline is not None and time.perf_counter() >= self.deadline:
@@ -163,8 +167,12 @@ def twin_dir(ctx: Context, cfg: TrainConfig) -> Path | None:
     return None if twin is None else run_dir(ctx, dataclasses.replace(cfg, method=twin))
 
 
+def _rates(ctx: Context) -> dict[str, float]:
+    return RATES["gpu" if ctx.backend != "cpu" else "cpu"]
+
+
 def _train_estimate(ctx: Context, cfg: TrainConfig, shared: bool = False) -> float:
-    r = RATES["gpu" if ctx.backend != "cpu" else "cpu"]
+    r = _rates(ctx)
     rate = r["ppo"] if not cfg.has_herd else r["rarl"] if cfg.herd_size == 1 else r["herd"]
     steps = cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter * cfg.seeds
     t = 0.0 if shared else steps / rate + r["compile"]
@@ -213,9 +221,16 @@ def fig3_methods() -> tuple[str, ...]:
 
 # --- evaluation units ----------------------------------------------------------------------------------------------
 def _eval_estimate(ctx: Context, cfg: TrainConfig, n_learned: int, n_fixed: int) -> float:
-    r = RATES["gpu" if ctx.backend != "cpu" else "cpu"]
+    """Run time of the conditions, plus compiling their two programs (the clean and the learned attack) the first
+    time the plan meets this task's policy shape: later runs of that shape reuse them (evaluate.evaluation_env)."""
+    r = _rates(ctx)
     b = ctx.preset.budget
-    return n_fixed * r["fixed"] + n_learned * (b.env_steps * b.seeds * cfg.seeds / r["attack"] + r["compile"] / 3)
+    shape = (cfg.task, cfg.controller, cfg.spec.adaptation, cfg.seeds)
+    first = shape not in ctx.counted
+    ctx.counted.add(shape)
+    clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
+    return (n_fixed * clean + n_learned * b.env_steps * b.seeds * cfg.seeds / r["attack"]
+            + (r["eval_compile"] if first else 0.0))
 
 
 def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: list[tuple[str, float]]) -> bool:
@@ -263,6 +278,7 @@ def table4_config(ctx: Context, m: int, k: str) -> TrainConfig:
 # --- the plan ------------------------------------------------------------------------------------------------------
 def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
     units: list[Unit] = []
+    planned: set[Path] = set()  # the run directories of the train stage
     runs = table_runs(ctx)
     fixed, learned = suite_conditions()
     c0 = ctx.controllers[0]
@@ -273,7 +289,7 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
             needed.update({(c0, t, m): run_of(ctx, c0, t, m) for t in ctx.tasks for m in fig3_methods()})
         if "fig4" in stages and "gate" in ctx.tasks:
             needed[(c0, "gate", "reforma")] = run_of(ctx, c0, "gate", "reforma")
-        planned = {d for _, d in needed.values()}
+        planned |= {d for _, d in needed.values()}
         # a run whose phase-1 twin is trained earlier in the plan starts phase 2 from it (REFORMA-n from REFORMA)
         units += [train_unit(ctx, cfg, twin=t if (t := twin_dir(ctx, cfg)) in planned else None)
                   for cfg, _ in needed.values()]
@@ -286,7 +302,8 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
     if "table4" in stages:
         for m, k in ctx.preset.table4_grid:
             cfg = table4_config(ctx, m, k)
-            units.append(train_unit(ctx, cfg, stage="table4"))
+            if run_dir(ctx, cfg) not in planned:  # else it is a run of the train stage (Table II's ROLAH run)
+                units.append(train_unit(ctx, cfg, stage="table4"))
             units.append(eval_unit(ctx, cfg, run_dir(ctx, cfg), run_label(cfg) + "-eval", ("none", "noiseX"),
                                    [("learned1x", ALPHA_TRAIN)], "table4"))
         units.append(derived("table4", "table4_hover", lambda: write_table4(ctx)))
@@ -299,7 +316,8 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
         units.append(derived("fig3", "fig3_alpha_sweep", lambda: write_fig3(ctx)))
     if "fig4" in stages and "gate" in ctx.tasks:
         cfg, d = run_of(ctx, c0, "gate", "reforma")
-        units.append(Unit("fig4", "fig4_latent_gate", _eval_estimate(ctx, cfg, 1, 2) / max(cfg.seeds, 1),
+        units.append(Unit("fig4", "fig4_latent_gate",  # its own programs: a longer episode, one policy seed
+                          _rates(ctx)["eval_compile"] + _eval_estimate(ctx, cfg, 1, 2) / max(cfg.seeds, 1),
                           lambda: _fig4_data(ctx, d, compute=False) is not None,
                           lambda _p: write_fig4(ctx, d)))
     if "report" in stages:

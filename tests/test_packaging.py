@@ -43,3 +43,23 @@ def test_first_import_prints_no_third_party_noise():
     code = "import reforma_jax.evaluate, reforma_jax.reproduce, reforma_jax.train"
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0 and p.stdout == "" and "warp" not in p.stderr, (p.stdout, p.stderr)
+
+
+def test_source_checkout_not_installed_reads_the_checkouts_mjcf(monkeypatch):
+    """Run from a checkout on PYTHONPATH, there is no package reforma_jax.assets: the MJCF is the checkout's
+    assets/quadrotor.xml; with neither, the error names the file."""
+    import importlib.resources
+
+    from reforma_jax.sim import quadrotor
+
+    def no_package(name):
+        raise ModuleNotFoundError(f"No module named {name!r}")
+
+    monkeypatch.setattr(importlib.resources, "files", no_package)
+    assert quadrotor._asset("quadrotor.xml") == Path(__file__).resolve().parents[1] / "assets" / "quadrotor.xml"
+    try:
+        quadrotor._asset("missing.xml")
+    except FileNotFoundError as e:
+        assert "missing.xml" in str(e) and "pip install" in str(e)
+    else:
+        raise AssertionError("a missing asset must raise")

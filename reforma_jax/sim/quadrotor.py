@@ -24,8 +24,22 @@ from mujoco import mjx
 from reforma_jax.sim import control as C
 from reforma_jax.sim import params as P
 
-# The repository's top-level assets/ is the package reforma_jax.assets (pyproject.toml), in a wheel and editable alike.
-ASSET = Path(str(importlib.resources.files("reforma_jax.assets").joinpath("quadrotor.xml")))
+
+def _asset(name: str) -> Path:
+    """The repository's top-level assets/ is the package reforma_jax.assets (pyproject.toml), in a wheel and an
+    editable install alike. A source checkout on PYTHONPATH, not installed, has no such package: there the file is
+    read from the checkout's assets/ itself, which is the same file."""
+    try:
+        return Path(str(importlib.resources.files("reforma_jax.assets").joinpath(name)))
+    except ModuleNotFoundError:
+        src = Path(__file__).resolve().parents[2] / "assets" / name
+        if src.is_file():
+            return src
+        raise FileNotFoundError(f"{name}: reforma_jax is neither installed with its assets (pip install .) nor run "
+                                f"from a source checkout (no {src})") from None
+
+
+ASSET = _asset("quadrotor.xml")
 DRONE_BODY = "drone"
 
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from reforma_jax import latent, tasks
 from reforma_jax.config import ALPHA_TRAIN
+from reforma_jax.rl import attack
 from reforma_jax.runlog import versions, write_json
 
 # Knob defaults per preset (gpu: one H100 in a few minutes; tiny: a CPU smoke run).
@@ -79,9 +80,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.adversary == "fresh":
         t1 = time.perf_counter()
         adversary, scores = latent.fresh_adversary(
-            cfg.task_config(), policy, ALPHA_TRAIN, seeds=args.adv_seeds, iterations=args.adv_iters,
-            envs=args.adv_envs, unroll=knobs["adv_unroll"], episodes=args.adv_episodes,
-            minibatches=knobs["adv_minibatches"], seed=args.seed)
+            cfg.task_config(), policy, ALPHA_TRAIN,
+            attack.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs,
+                                unroll=knobs["adv_unroll"], minibatches=knobs["adv_minibatches"]),
+            episodes=args.adv_episodes, seed=args.seed)
         adv_info.update({"alpha": ALPHA_TRAIN, "seeds": args.adv_seeds, "iterations": args.adv_iters,
                          "envs": args.adv_envs, "unroll": knobs["adv_unroll"],
                          "return_per_adv_seed_at_alpha_train": scores, "seconds": time.perf_counter() - t1})

@@ -6,8 +6,10 @@ drones, starts and disturbance noise are a function of --seed only (common rando
 - no disturbance; noise X/Y/Z (a^p[i] + N(0, 0.5²)); random X/Y/Z (a^p[i] ~ U(−1, 1));
 - a learned adversary at α ∈ {0.5, 1, 1.5} × α_train, and the paper's literal α ∈ {0.005, 0.01, 0.015} as extra
   rows: for every policy seed and α, --adv-seeds fresh adversaries are trained by the shared PPO core against the
-  frozen policy (--adv-iters PPO iterations × --adv-envs envs × 32 steps each); the strongest on a selection set
-  of --adv-select-episodes episodes of its own counts, scored on the common evaluation episodes.
+  frozen policy (--adv-iters PPO iterations × --adv-envs envs × 32 steps each; by default the convergence study's
+  budget per α, `rl.attack.CONVERGED_BUDGET`), --adv-seeds more where their spread exceeds 0.01 (up to
+  --adv-rounds rounds); the strongest on a selection set of --adv-select-episodes episodes of its own counts,
+  scored on the common evaluation episodes.
 
 Output: per run and condition the mean normalized return per seed; per category (noise, random, learned) and
 overall the mean ± std across seeds; a markdown table in the paper's layout, a JSON file with every number and
@@ -41,7 +43,7 @@ from reforma_jax.store import Store, default_root
 from reforma_jax.tasks.oracle import episode_oracle
 from reforma_jax.treeutil import index, stack
 
-DEFAULT_BUDGET = AttackBudget()
+DEFAULT_BUDGET = attack.CONVERGED_BUDGET  # DESIGN §8: from the committed convergence study
 FIXED = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ")
 LEARNED_MULTIPLES = (0.5, 1.0, 1.5)  # × α_train (DESIGN §6)
 PAPER_ALPHAS = (0.005, 0.01, 0.015)  # the paper's literal values: extra rows
@@ -123,7 +125,7 @@ def condition_units(env: tasks.Env, policies: Policy, *, episodes: int, seed: in
     base = {"kind": "evaluation", "task": dataclasses.asdict(env.cfg), "episodes": episodes, "eval_seed": seed}
     out = {name: [{**base, "policy": fp, "condition": name} for fp in prints] for name in fixed}
     for name, alpha in learned or ():
-        out[name] = [{**base, "policy": fp, "condition": name, "alpha": alpha, "budget": budget.as_dict()}
+        out[name] = [{**base, "policy": fp, "condition": name, "alpha": alpha, "budget": budget.at(alpha).as_dict()}
                      for fp in prints]
     return out
 
@@ -140,7 +142,8 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
                       budget: AttackBudget = DEFAULT_BUDGET, log=print,
                       store: Store | None = None) -> dict[str, list[float]]:
     """{condition: mean normalized return per policy seed} for stacked `policies` [S] (and, per learned condition,
-    '<name>:per_adversary': [S, n] each adversary seed's attacked return).
+    '<name>:per_adversary': per seed, each of its adversaries' attacked return; more than `budget.seeds` where
+    their spread called for another round, `AttackBudget.rounds`).
 
     The env is the task with α from each condition (not a training range) and the history the policy reads;
     neither changes the episodes' draws, so every method sees the same drones, starts and noise. Each policy seed ×
@@ -153,7 +156,7 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
     prints = [d["policy"] for d in dets[next(iter(dets))]] if dets else []
     out: dict[str, list] = {}
 
-    def units(name: str, extra: dict[str, Any], compute: Callable[[Policy, list[int]], list[dict[str, Any]]]):
+    def units(name: str, compute: Callable[[Policy, list[int]], list[dict[str, Any]]]):
         vals = [store.get(d) for d in dets[name]]
         missing = [i for i, v in enumerate(vals) if v is None]
         if missing:
@@ -164,7 +167,7 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
         return vals
 
     for name in fixed:
-        vals = units(name, {}, lambda sub, _, name=name: [
+        vals = units(name, lambda sub, _, name=name: [
             {"return": float(x)} for x in np.asarray(clean(sub, tasks.Disturbance.parse(name)))])
         out[name] = [v["return"] for v in vals]
     for name, alpha in learned or ():
@@ -173,10 +176,10 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
         def attacked(sub: Policy, which: list[int], name=name, alpha=alpha) -> list[dict[str, Any]]:
             roots = jnp.stack([prng.stream(jax.random.PRNGKey(seed), f"{name}/{prints[i]}") for i in which])
             res = attack.learned_attack(env, sub, alpha, budget, roots, keys, selection_keys(seed, budget))
-            return [{"return": float(r), "per_adversary": np.asarray(a).tolist()}
-                    for r, a in zip(np.asarray(res.strongest_return), np.asarray(res.returns), strict=True)]
+            return [{"return": float(r), "per_adversary": a}
+                    for r, a in zip(np.asarray(res.strongest_return), res.per_adversary(), strict=True)]
 
-        vals = units(name, {"alpha": alpha, "budget": budget.as_dict()}, attacked)
+        vals = units(name, attacked)
         out[name] = [v["return"] for v in vals]  # the strongest adversary seed counts
         out[name + ":per_adversary"] = [v["per_adversary"] for v in vals]
         log(f"  {name} (α = {alpha:g}): {np.mean(out[name]):.3f} ({time.perf_counter() - t0:.0f} s)")
@@ -298,10 +301,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", default=None, help="evaluate on another task than the runs'")
     ap.add_argument("--no-learned", action="store_true", help="skip the learned-adversary conditions")
     ap.add_argument("--no-literal", action="store_true", help="skip the paper's literal α rows")
-    ap.add_argument("--adv-seeds", type=int, default=AttackBudget.seeds)
-    ap.add_argument("--adv-iters", type=int, default=AttackBudget.iterations)
-    ap.add_argument("--adv-envs", type=int, default=AttackBudget.envs)
-    ap.add_argument("--adv-select-episodes", type=int, default=AttackBudget.select_episodes,
+    b = DEFAULT_BUDGET
+    ap.add_argument("--adv-seeds", type=int, default=b.seeds)
+    ap.add_argument("--adv-iters", type=int, default=None,
+                    help=f"PPO iterations per adversary at every α (default: the convergence study's, {b.iterations}"
+                         + "".join(f"; {it} at α = {a:g}" for a, it in b.per_alpha) + ")")
+    ap.add_argument("--adv-rounds", type=int, default=b.rounds,
+                    help=f"rounds of --adv-seeds adversaries at most: another round where their spread exceeds "
+                         f"{b.spread_limit:g}")
+    ap.add_argument("--adv-envs", type=int, default=b.envs)
+    ap.add_argument("--adv-select-episodes", type=int, default=b.select_episodes,
                     help="episodes (a set of their own) on which each policy's strongest adversary is picked")
     ap.add_argument("--store", default=None, metavar="DIR",
                     help="the result store: finished units are kept there and not computed again (default: "
@@ -314,8 +323,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         ap.error(f"--episodes must be >= 1, got {args.episodes}")
     try:
-        budget = AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs,
-                              select_episodes=args.adv_select_episodes)
+        budget = dataclasses.replace(DEFAULT_BUDGET, seeds=args.adv_seeds, envs=args.adv_envs, rounds=args.adv_rounds,
+                                     select_episodes=args.adv_select_episodes)
+        if args.adv_iters is not None:  # one budget for every α
+            budget = dataclasses.replace(budget, iterations=args.adv_iters, per_alpha=())
         if args.task is not None:
             tasks.task_config(args.task)
     except ValueError as e:

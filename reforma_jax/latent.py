@@ -99,19 +99,17 @@ def trace(env: tasks.Env, policy: pol.Policy, adversary: ACParams, keys: jax.Arr
     return out
 
 
-def fresh_adversary(task_cfg: tasks.TaskConfig, policy: pol.Policy, alpha: float, *, seeds: int, iterations: int,
-                    envs: int, unroll: int = 32, minibatches: int = 4, episodes: int = 64,
-                    seed: int = 0) -> tuple[ACParams, list[float]]:
-    """The strongest of `seeds` fresh adversaries trained (the one learned attack, `rl.attack.learned_attack`)
-    against the frozen deployed `policy` at a fixed α on `task_cfg`'s episodes → (its params, each seed's mean
+def fresh_adversary(task_cfg: tasks.TaskConfig, policy: pol.Policy, alpha: float, budget: attack.AttackBudget, *,
+                    episodes: int = 64, seed: int = 0) -> tuple[ACParams, list[float]]:
+    """The strongest fresh adversary of `budget` trained (the one learned attack, `rl.attack.learned_attack`)
+    against the frozen deployed `policy` at a fixed α on `task_cfg`'s episodes → (its params, each adversary's mean
     attacked return on `episodes` episodes)."""
     env = tasks.Env(dataclasses.replace(task_cfg, alpha_range=(0.0, 0.0), alpha_norm=1.0,
                                         history_len=policy.history_len))
-    budget = attack.AttackBudget(seeds=seeds, iterations=iterations, envs=envs, unroll=unroll, minibatches=minibatches)
     key = jax.random.PRNGKey(seed)
     keys = jax.random.split(prng.stream(key, "latent/attack-episodes"), episodes)
     res = attack.learned_attack(env, stack([policy]), alpha, budget, key[None], keys)
-    return index(index(res.adversaries, 0), int(res.strongest[0])), np.asarray(res.returns[0]).tolist()
+    return index(index(res.adversaries, 0), int(res.strongest[0])), res.per_adversary()[0]
 
 
 def fit_readout(z: np.ndarray, alpha: np.ndarray, mask: np.ndarray) -> np.ndarray:

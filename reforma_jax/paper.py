@@ -155,7 +155,7 @@ def alpha_drops(runs: list[dict[str, Any]], learned_alphas: dict[str, float]) ->
             rows.append({"method": r["method"], "condition": name, "alpha": alpha, "attacked": float(att.mean()),
                          "attacked_std_across_seeds": float(att.std()), "drop": float(drop.mean()),
                          "drop_std": float(drop.std()), "drop_p": p,
-                         "adversary_spread": None if adv is None else float(np.mean(np.std(adv, axis=1)))})
+                         "adversary_spread": None if adv is None else float(np.mean([np.std(a) for a in adv]))})
     return rows
 
 
@@ -229,14 +229,26 @@ def _devices(res: dict[str, Any]) -> str:
     return ", ".join(res.get("evaluated_on") or v.get("devices", [])[:1])
 
 
+def budget_text(b: dict[str, Any]) -> str:
+    """The learned attack's budget (`AttackBudget.as_dict()`) in words, its per-α budgets and extra rounds included."""
+    steps = b["envs"] * b["unroll"]
+    text = f"the strongest of {b['seeds']} fresh adversaries"
+    if b.get("rounds", 1) > 1:
+        text += (f" (up to {b['seeds'] * b['rounds']} where their spread on the selection episodes exceeds "
+                 f"{b['spread_limit']:g})")
+    text += f", {b['env_steps_per_adversary']:,} env steps each"
+    if b.get("per_alpha"):
+        text += " (" + ", ".join(f"{it * steps:,} at α = {a:g}" for a, it in b["per_alpha"]) + ")"
+    return text
+
+
 def table4_header(res: dict[str, Any]) -> str:
     s, b = res["settings"], res["settings"]["attack_budget"]
     return (f"# Table IV: ROLAH herd size and worst-k (hover)\n\n`{_command(res)}`; evaluated on {_devices(res)}; "
             f"{s['seeds']} seeds per configuration, {s['steps']:,} env steps per seed ({s['preset']} preset, "
             f"{s['controller']}); {s['episodes']} evaluation episodes (the same for every configuration); learned "
-            f"adversary at α_train = {s['alpha_train']}: strongest of {b['seeds']} fresh seeds, "
-            f"{b['env_steps_per_adversary']:,} env steps each. Cells: mean ± std across seeds; (paper) = the paper's "
-            "Table IV, its learned column at its α_train = 0.01.\n\n")
+            f"adversary at α_train = {s['alpha_train']}: {budget_text(b)}. Cells: mean ± std across seeds; (paper) = "
+            "the paper's Table IV, its learned column at its α_train = 0.01.\n\n")
 
 
 def table4_md(res: dict[str, Any]) -> str:
@@ -258,7 +270,7 @@ def fig3_header(res: dict[str, Any]) -> str:
     s, b = res["settings"], res["settings"]["attack_budget"]
     return (f"# Fig. 3: REFORMA vs REFORMA-n across α\n\n`{_command(res)}`; evaluated on {_devices(res)}; "
             f"{s['episodes']} evaluation episodes per seed (the same for every method); learned adversary at each α: "
-            f"strongest of {b['seeds']} fresh seeds, {b['env_steps_per_adversary']:,} env steps each; α = 0 is the "
+            f"{budget_text(b)}; α = 0 is the "
             f"undisturbed return. Training range of α: [0, {s['train_range'][1]:g}] (α_train = {s['alpha_train']})."
             " Cells: mean ± std across seeds.\n\n")
 

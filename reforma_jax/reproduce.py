@@ -37,6 +37,7 @@ import numpy as np
 
 from reforma_jax import evaluate, methods, paper, runlog
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig, build_config
+from reforma_jax.rl import attack
 from reforma_jax.rl.attack import AttackBudget
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rundir import RunDir
@@ -72,25 +73,32 @@ class Preset:
 
 PRESETS = {
     "gpu": Preset("gpu", "gpu", seeds=10, steps=30_000_000, adapt_steps=10_000_000, episodes=1024,
-                  budget=AttackBudget()),
+                  budget=attack.CONVERGED_BUDGET),
     "cpu": Preset("cpu", "cpu", seeds=2, steps=4_000_000, adapt_steps=500_000, episodes=128,
-                  budget=AttackBudget(seeds=2, iterations=20, envs=256, select_episodes=64), table4_seeds=2),
+                  budget=AttackBudget(seeds=2, iterations=20, envs=256, select_episodes=64, rounds=3), table4_seeds=2),
     "tiny": Preset("tiny", "tiny", seeds=2, steps=1024, adapt_steps=256, episodes=8,
-                   budget=AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2, select_episodes=8),
+                   budget=AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2, select_episodes=8,
+                                      rounds=3),
                    train_overrides=(("task.episode_s", 1.0),), table4_grid=((10, "30%"),), table4_seeds=2,
                    fig3_multiples=(0.0, 1.0, 1.5), fig4_levels=(0.0, 0.5, 1.0), fig4_every=20,
                    fig4_episodes=(2, 4)),
 }
 
 # Rates for --dry-run's estimates before anything has run in DIR (then DIR/timings.json replaces them): env steps/s
-# of all seeds together per kind of training run, of the learned attack and of a clean evaluation; seconds to compile
-# a training phase ("compile") and one policy shape's evaluation programs ("eval_compile"). GPU: one NVIDIA H200, 10
-# vmapped seeds (BENCHMARKS.md, "Training cost per method" and "Evaluation cost"); CPU: 2 cores, the tiny plan
-# (BENCHMARKS.md, "Reproducing the paper"), where compiling is nearly all of it.
-RATES = {"gpu": {"ppo": 1.04e7, "rarl": 7.0e6, "herd": 5.2e6, "phase2": 1.36e6, "attack": 3.9e6, "eval": 1.0e7,
-                 "compile": 30.0, "eval_compile": 30.0},
-         "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "phase2": 1.0e4, "attack": 5.0e4, "eval": 5.0e4,
-                 "compile": 45.0, "eval_compile": 45.0}}
+# of all seeds together per kind of training run ("herd_adapt": REFORMA's and REFORMA-n's phase 1), of the learned
+# attack ("attack_adapt": against a policy with ρ) and of a clean evaluation; seconds to compile a training phase
+# ("compile", "compile_phase2") and one policy shape's evaluation programs ("eval_compile"); seconds per training
+# phase outside compiling and training ("phase_overhead": the periodic and final evaluations, checkpoints, export).
+# GPU: one NVIDIA H200, 10 vmapped seeds, the train stage of parity hover (BENCHMARKS.md, "Reproducing the paper");
+# the attack rates from the convergence study's segments on the same GPU ("Attack convergence"), the clean
+# evaluation's from "Evaluation cost". CPU: 2 cores, the tiny plan (BENCHMARKS.md, "Reproducing the paper"), where
+# compiling is nearly all of it (its overhead is counted in "compile").
+RATES = {"gpu": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
+                 "attack": 6.5e6, "attack_adapt": 3.1e6, "eval": 1.0e7,
+                 "compile": 45.0, "compile_phase2": 20.0, "eval_compile": 30.0, "phase_overhead": 25.0},
+         "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "herd_adapt": 2.5e4, "phase2": 1.0e4,
+                 "attack": 5.0e4, "attack_adapt": 5.0e4, "eval": 5.0e4,
+                 "compile": 45.0, "compile_phase2": 45.0, "eval_compile": 45.0, "phase_overhead": 0.0}}
 
 
 @dataclasses.dataclass
@@ -173,11 +181,12 @@ def _rates(ctx: Context) -> dict[str, float]:
 
 def _train_estimate(ctx: Context, cfg: TrainConfig, shared: bool = False) -> float:
     r = _rates(ctx)
-    rate = r["ppo"] if not cfg.has_herd else r["rarl"] if cfg.herd_size == 1 else r["herd"]
+    rate = (r["ppo"] if not cfg.has_herd else r["rarl"] if cfg.herd_size == 1
+            else r["herd_adapt"] if cfg.has_adaptation else r["herd"])
     steps = cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter * cfg.seeds
-    t = 0.0 if shared else steps / rate + r["compile"]
+    t = 0.0 if shared else steps / rate + r["compile"] + r["phase_overhead"]
     if cfg.has_adaptation:
-        t += cfg.adapt_iters * cfg.steps_per_iter * cfg.seeds / r["phase2"] + r["compile"]
+        t += cfg.adapt_iters * cfg.steps_per_iter * cfg.seeds / r["phase2"] + r["compile_phase2"] + r["phase_overhead"]
     return t
 
 
@@ -220,17 +229,20 @@ def fig3_methods() -> tuple[str, ...]:
 
 
 # --- evaluation units ----------------------------------------------------------------------------------------------
-def _eval_estimate(ctx: Context, cfg: TrainConfig, n_learned: int, n_fixed: int) -> float:
+def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, float]], n_fixed: int) -> float:
     """Run time of the conditions, plus compiling their two programs (the clean and the learned attack) the first
-    time the plan meets this task's policy shape: later runs of that shape reuse them (evaluate.evaluation_env)."""
+    time the plan meets this task's policy shape: later runs of that shape reuse them (evaluate.evaluation_env).
+    A learned condition counts one round of adversaries at its α's budget (`AttackBudget.at`); a further round,
+    where their spread calls for it, is not foreseen."""
     r = _rates(ctx)
     b = ctx.preset.budget
     shape = (cfg.task, cfg.controller, cfg.spec.adaptation, cfg.seeds)
     first = shape not in ctx.counted
     ctx.counted.add(shape)
     clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
-    return (n_fixed * clean + n_learned * b.env_steps * b.seeds * cfg.seeds / r["attack"]
-            + (r["eval_compile"] if first else 0.0))
+    attack_steps = sum(b.at(alpha).env_steps for _, alpha in learned) * b.seeds * cfg.seeds
+    rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
+    return n_fixed * clean + attack_steps / rate + (r["eval_compile"] if first else 0.0)
 
 
 def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: list[tuple[str, float]]) -> bool:
@@ -256,7 +268,7 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
         c, policies = evaluate.load_run(d)
         _evaluate(ctx, c, policies, fixed, learned, ctx.store)
 
-    return Unit(stage, label, _eval_estimate(ctx, cfg, len(learned), len(fixed)),
+    return Unit(stage, label, _eval_estimate(ctx, cfg, learned, len(fixed)),
                 lambda: _conditions_done(ctx, d, fixed, learned), run)
 
 
@@ -316,8 +328,9 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
         units.append(derived("fig3", "fig3_alpha_sweep", lambda: write_fig3(ctx)))
     if "fig4" in stages and "gate" in ctx.tasks:
         cfg, d = run_of(ctx, c0, "gate", "reforma")
+        fig4_s = _eval_estimate(ctx, cfg, [("fig4", ALPHA_TRAIN)], 2) / max(cfg.seeds, 1)
         units.append(Unit("fig4", "fig4_latent_gate",  # its own programs: a longer episode, one policy seed
-                          _rates(ctx)["eval_compile"] + _eval_estimate(ctx, cfg, 1, 2) / max(cfg.seeds, 1),
+                          _rates(ctx)["eval_compile"] + fig4_s,
                           lambda: _fig4_data(ctx, d, compute=False) is not None,
                           lambda _p: write_fig4(ctx, d)))
     if "report" in stages:
@@ -341,10 +354,10 @@ def write_suite_table(ctx: Context, controller: str, task: str) -> dict[str, Any
     header = (f"{cfg.seeds} seeds per method (vmapped), {cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,}"
               f" env steps per seed ({ctx.preset.train_preset} preset; REFORMA / REFORMA-n: + "
               f"{ctx.preset.adapt_steps:,} in phase 2); {res['episodes']} evaluation episodes (common random "
-              f"numbers); learned adversary: the strongest of {ctx.preset.budget.seeds} fresh adversaries, "
-              f"{ctx.preset.budget.env_steps:,} env steps each; α_train = {ALPHA_TRAIN}. Rows marked (paper) are "
-              "the paper's; its learned rows and category are at its literal α = 0.005 / 0.01 / 0.015 (ours: the "
-              "α_train multiples; the literal α are the `learned@` columns).")
+              f"numbers); learned adversary: {paper.budget_text(ctx.preset.budget.as_dict())}; "
+              f"α_train = {ALPHA_TRAIN}. Rows marked (paper) are the paper's; its learned rows and category are at "
+              "its literal α = 0.005 / 0.01 / 0.015 (ours: the α_train multiples; the literal α are the `learned@` "
+              "columns).")
     res = paper.write_table(res | {"provenance": _provenance(ctx, paper.table_name(task, controller))},
                             ctx.out / "tables", header)
     return res
@@ -426,9 +439,7 @@ def _fig4_data(ctx: Context, d: Path, compute: bool) -> dict[str, Any] | None:
     policy, prot, _ = latent.seed_parts(cfg, carry, 0)
     T = len(p.fig4_levels) * p.fig4_every
     schedule = latent.staircase(np.float32(p.fig4_levels) * ALPHA_TRAIN, p.fig4_every)[:T]
-    adversary, scores = latent.fresh_adversary(cfg.task_config(), policy, ALPHA_TRAIN, seeds=p.budget.seeds,
-                                               iterations=p.budget.iterations, envs=p.budget.envs,
-                                               unroll=p.budget.unroll, minibatches=p.budget.minibatches,
+    adversary, scores = latent.fresh_adversary(cfg.task_config(), policy, ALPHA_TRAIN, p.budget,
                                                episodes=p.fig4_episodes[1], seed=p.eval_seed)
     data = latent.figure4_data(tasks.Env(latent.long_task(cfg, T)), policy, adversary, schedule, prot=prot,
                                stair_episodes=p.fig4_episodes[0], calib_episodes=p.fig4_episodes[1],

@@ -1,5 +1,6 @@
 """The adversary herd (RARL / ROLAH): selection, shapes, zero-sum rewards, common-random-number scoring, attacks."""
 
+import dataclasses
 import functools
 
 import jax
@@ -178,3 +179,54 @@ def test_the_budget_rule_of_a_convergence_curve():
     assert attack.budget_from_curve(steps, probe, tolerance=0.012) == 10_500_000
     flat = [0.5, 0.3, 0.3, 0.3, 0.3, 0.3]
     assert attack.budget_from_curve(steps, flat) == 5_200_000  # 0.75 · 3.9M lies before the first point
+
+
+def test_more_adversaries_where_their_spread_exceeds_the_limit():
+    """DESIGN §8: a policy whose adversaries' selection returns spread more than `spread_limit` gets `seeds` more,
+    up to `rounds` rounds, from the same compiled program; round 0 is the single-round attack itself, a policy's
+    extra adversaries count only for it, and the strongest is picked among the adversaries that count."""
+    env = tasks.make("hover", randomize=False, episode_s=0.5, start_halfwidth=0.1)
+    cfg = ppo.PPOConfig(actor_hidden=(16, 16), critic_hidden=(16, 16))
+    policies = stack([Policy(networks.init_params(jax.random.PRNGKey(i), tasks.OBS_DIM, 0, tasks.ACT_DIM,
+                                                  cfg.network)) for i in range(2)])
+    one = attack.AttackBudget(seeds=3, iterations=2, envs=16, unroll=8, minibatches=2)
+    score, select = (jax.random.split(jax.random.PRNGKey(k), 8) for k in (1, 2))
+    roots = jax.random.split(jax.random.PRNGKey(3), 2)
+    base = attack.learned_attack(env, policies, 0.5, one, roots, score, select)
+    spread = np.std(np.asarray(base.selection), axis=1)
+    assert spread.min() > 0  # untrained adversaries differ: the limits below split the two policies
+    program = attack.make_learned_attack(env, dataclasses.replace(one, rounds=3), 8, 8)  # one program per shape
+    before = program._cache_size()
+
+    never = attack.learned_attack(env, policies, 0.5, dataclasses.replace(one, rounds=3, spread_limit=1.0), roots,
+                                  score, select)
+    np.testing.assert_array_equal(np.asarray(never.returns), np.asarray(base.returns))  # no extra round ran
+    always = attack.learned_attack(env, policies, 0.5, dataclasses.replace(one, rounds=3, spread_limit=0.0), roots,
+                                   score, select)
+    assert always.returns.shape == (2, 9) and np.asarray(always.valid).all()
+    np.testing.assert_array_equal(np.asarray(always.returns)[:, :3], np.asarray(base.returns))  # round 0 unchanged
+    assert program._cache_size() == before  # every round is the one program
+    np.testing.assert_array_equal(np.asarray(always.strongest), np.argmin(np.asarray(always.selection), axis=1))
+
+    limit = float(spread.mean())  # one policy above the limit, the other below
+    split = attack.learned_attack(env, policies, 0.5, dataclasses.replace(one, rounds=2, spread_limit=limit), roots,
+                                  score, select)
+    more = spread > limit
+    assert more.any() and not more.all()
+    np.testing.assert_array_equal(np.asarray(split.valid)[:, 3:], np.repeat(more[:, None], 3, axis=1))
+    assert [len(a) for a in split.per_adversary()] == [6 if m else 3 for m in more]
+    sel = np.where(np.asarray(split.valid), np.asarray(split.selection), np.inf)
+    np.testing.assert_array_equal(np.asarray(split.strongest), np.argmin(sel, axis=1))
+
+
+def test_attack_budget_per_alpha():
+    """`AttackBudget.at`: an α named in `per_alpha` gets its own iterations, any other the default; the per-α budget
+    carries no `per_alpha`, so its result-store key is the same whatever the other α's budgets are."""
+    b = attack.AttackBudget(iterations=400, per_alpha=((0.6, 220),))
+    assert b.at(1.5 * 0.4).iterations == 220 and b.at(0.4).iterations == 400
+    assert b.at(0.6).as_dict() == attack.AttackBudget(iterations=220).as_dict()
+    assert attack.AttackBudget(iterations=400, per_alpha=((0.2, 100),)).at(0.4) == b.at(0.4)
+    with pytest.raises(ValueError, match="per_alpha"):
+        attack.AttackBudget(per_alpha=((0.6, 0),))
+    with pytest.raises(ValueError, match="rounds"):
+        attack.AttackBudget(rounds=0)

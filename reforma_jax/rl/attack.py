@@ -74,7 +74,12 @@ def attacked_returns(env: tasks.Env, policy: pol.Policy, adversary: ACParams, ke
 class AttackBudget:
     """The learned adversary's budget: `seeds` fresh adversaries per policy and α, each trained for `iterations` PPO
     iterations of `envs` × `unroll` env steps; the strongest on `select_episodes` episodes of its own (DESIGN §8:
-    never the scoring episodes) counts."""
+    never the scoring episodes) counts.
+
+    `rounds`: DESIGN §8's "more where the spread exceeds 0.01": after a round, each policy whose adversaries' returns
+    on the selection episodes spread (std) more than `spread_limit` gets `seeds` more fresh adversaries, up to
+    `rounds` rounds (the same compiled program every round). `per_alpha`: ((α, iterations), ...) where the
+    convergence study set a budget of its own for an α (`at`)."""
 
     seeds: int = 3
     iterations: int = 60
@@ -82,14 +87,28 @@ class AttackBudget:
     unroll: int = 32
     minibatches: int = 4
     select_episodes: int = 256
+    rounds: int = 1
+    spread_limit: float = 0.01
+    per_alpha: tuple[tuple[float, int], ...] = ()
 
     def __post_init__(self):
-        for f in dataclasses.fields(self):
-            if int(getattr(self, f.name)) < 1:
-                raise ValueError(f"attack budget: {f.name} must be >= 1, got {getattr(self, f.name)}")
+        for f in ("seeds", "iterations", "envs", "unroll", "minibatches", "select_episodes", "rounds"):
+            if int(getattr(self, f)) < 1:
+                raise ValueError(f"attack budget: {f} must be >= 1, got {getattr(self, f)}")
+        if not self.spread_limit >= 0:
+            raise ValueError(f"attack budget: spread_limit must be >= 0, got {self.spread_limit}")
+        for a, it in self.per_alpha:
+            if int(it) < 1:
+                raise ValueError(f"attack budget: per_alpha iterations must be >= 1, got {it} at α = {a}")
         if (self.envs * self.unroll) % self.minibatches:
             raise ValueError(f"attack budget: envs x unroll = {self.envs * self.unroll} is not divisible by "
                              f"minibatches = {self.minibatches}")
+
+    def at(self, alpha: float) -> AttackBudget:
+        """The budget of one α: `per_alpha`'s iterations where it names α (to 1e-6), else `iterations`. The result
+        has no `per_alpha`, so an α's result-store key does not change when another α's budget does."""
+        its = next((int(it) for a, it in self.per_alpha if abs(float(a) - float(alpha)) < 1e-6), self.iterations)
+        return dataclasses.replace(self, iterations=its, per_alpha=())
 
     @property
     def env_steps(self) -> int:
@@ -99,37 +118,62 @@ class AttackBudget:
     def ppo(self) -> ppo.PPOConfig:
         return ppo.PPOConfig(num_minibatches=self.minibatches)
 
-    def as_dict(self) -> dict[str, int]:
+    def as_dict(self) -> dict[str, Any]:
         """The fields plus the env steps per adversary (what results record)."""
-        return {**dataclasses.asdict(self), "env_steps_per_adversary": self.env_steps}
+        d = dataclasses.asdict(self)
+        d["per_alpha"] = [list(x) for x in self.per_alpha]
+        return {**d, "env_steps_per_adversary": self.env_steps}
+
+
+# The evaluation budget, from the committed convergence study (DESIGN §8's rule, `budget_from_curve`, applied to
+# experiments/results/figures/attack_convergence_long.json: 3 fresh adversaries against 2 policy seeds each of PPO,
+# ROLAH and REFORMA on parity hover, 2048 envs × 32 steps per iteration; tests/test_attack_budget.py checks these
+# numbers against that file). At 1.5 α_train (0.6) the rule holds from 220 iterations (14.4M env steps). At α_train
+# it does not hold within the 400 iterations trained (26.2M: the last quarter still lowers the return by 0.008), so
+# α_train and every α the study did not measure take all 400: the longest attack measured, not a converged one.
+CONVERGED_BUDGET_CURVE = "experiments/results/figures/attack_convergence_long.json"
 
 
 @flax.struct.dataclass
 class AttackResult:
-    """n fresh adversaries trained against each of S frozen policies at one α.
+    """Fresh adversaries trained against each of S frozen policies at one α, n in all per policy (`rounds` × seeds).
 
     adversaries: trained parameters [S, n]; returns: each policy's mean deterministic return against each on the
     scoring episodes [S, n]; selection: the same on the selection episodes [S, n] (the scoring ones when the attack
-    has no separate set); strongest: [S] the index of each policy's strongest adversary (lowest selection return)."""
+    has no separate set); valid: [S, n] which adversaries count for that policy (a later round's adversaries count
+    only for the policies whose spread called for them); strongest: [S] the index of each policy's strongest valid
+    adversary (lowest selection return)."""
 
     adversaries: ACParams
     returns: jax.Array
     selection: jax.Array
     strongest: jax.Array
+    valid: jax.Array
 
     @property
     def strongest_return(self) -> jax.Array:
         """[S] each policy's return against its strongest adversary, on the scoring episodes."""
         return jnp.take_along_axis(self.returns, self.strongest[:, None], axis=1)[:, 0]
 
+    def per_adversary(self) -> list[list[float]]:
+        """Each policy's scoring returns of its valid adversaries (host lists; lengths may differ)."""
+        r, v = np.asarray(self.returns), np.asarray(self.valid)
+        return [row[ok].tolist() for row, ok in zip(r, v, strict=True)]
 
-@functools.lru_cache(maxsize=16)
+
 def make_learned_attack(env: tasks.Env, budget: AttackBudget, score_episodes: int, select_episodes: int = 0) -> Any:
-    """The learned attack as one compiled program (memoized per env, budget and episode counts):
+    """One round of the learned attack as one compiled program (memoized per env, the budget's shape of one round
+    and episode counts: budgets that differ only in rounds, spread limit or per-α table share it):
     attack(policies [S], fresh adversaries [S, n], train keys [S, n], score keys [E], select keys [E'], α)
     → `AttackResult`. Vmapped over policy seeds × adversary seeds; α and the episode keys are traced, so one program
     serves every α of a sweep and every episode set. `select_episodes` = 0: the strongest is picked on the scoring
     episodes themselves."""
+    return _round_program(env, dataclasses.replace(budget, rounds=1, spread_limit=0.0, per_alpha=()), score_episodes,
+                          select_episodes)
+
+
+@functools.lru_cache(maxsize=16)
+def _round_program(env: tasks.Env, budget: AttackBudget, score_episodes: int, select_episodes: int) -> Any:
     train_one = make_attack(env, budget.ppo, budget.envs, budget.unroll, budget.iterations)
 
     def per_policy(policy, fresh, keys, score_keys, select_keys, alpha):
@@ -145,24 +189,48 @@ def make_learned_attack(env: tasks.Env, budget: AttackBudget, score_episodes: in
         params, score, select = jax.vmap(per_policy, in_axes=(0, 0, 0, None, None, None))(
             policies, fresh, keys, score_keys, select_keys, alpha)
         return AttackResult(adversaries=params, returns=score, selection=select,
-                            strongest=jnp.argmin(select, axis=1))
+                            strongest=jnp.argmin(select, axis=1), valid=jnp.ones(score.shape, bool))
 
     return jax.jit(attack)
+
+
+def _spread(selection: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """[S] the std across each policy's valid adversaries of their selection returns."""
+    return np.array([np.std(row[ok]) for row, ok in zip(selection, valid, strict=True)])
 
 
 def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, keys: jax.Array,
                    score_keys: jax.Array, select_keys: jax.Array | None = None) -> AttackResult:
     """Train `budget.seeds` fresh adversaries against each of the stacked frozen `policies` [S] at α and score them
-    (`make_learned_attack`); `keys` [S] root each policy's adversaries (their init and training streams), so a
-    policy's result does not depend on which others are attacked with it. The one learned attack: evaluation, the
-    latent figures, the calibration and the videos use it."""
-    k_init = [prng.stream(k, "attack/init") for k in keys]
-    fresh = stack([fresh_adversaries(k, budget.seeds, budget.ppo) for k in k_init])
-    keys = jax.vmap(lambda k: jax.random.split(prng.stream(k, "attack/train"), budget.seeds))(keys)
+    (`make_learned_attack`); then, up to `budget.rounds` rounds in all, `seeds` more for each policy whose
+    adversaries' selection returns still spread more than `budget.spread_limit`. `keys` [S] root each policy's
+    adversaries (their init and training streams, one pair per round), so a policy's result does not depend on which
+    others are attacked with it. The one learned attack: evaluation, the latent figures, the calibration and the
+    videos use it. `budget.per_alpha` applies (`AttackBudget.at`)."""
+    budget = budget.at(alpha)
     program = make_learned_attack(env, budget, int(score_keys.shape[0]),
                                   0 if select_keys is None else int(select_keys.shape[0]))
     sel = score_keys if select_keys is None else select_keys
-    return program(policies, fresh, keys, score_keys, sel, jnp.float32(alpha))
+
+    def one_round(r: int) -> AttackResult:
+        tag = "attack" if r == 0 else f"attack/round{r}"  # round 0 keeps the single-round streams
+        fresh = stack([fresh_adversaries(prng.stream(k, f"{tag}/init"), budget.seeds, budget.ppo) for k in keys])
+        ks = jax.vmap(lambda k: jax.random.split(prng.stream(k, f"{tag}/train"), budget.seeds))(keys)
+        return program(policies, fresh, ks, score_keys, sel, jnp.float32(alpha))
+
+    res = one_round(0)
+    for r in range(1, budget.rounds):
+        more = _spread(np.asarray(res.selection), np.asarray(res.valid)) > budget.spread_limit
+        if not more.any():
+            break
+        new = one_round(r)
+        valid = jnp.concatenate([res.valid, jnp.broadcast_to(jnp.asarray(more)[:, None], new.valid.shape)], axis=1)
+        selection = jnp.concatenate([res.selection, new.selection], axis=1)
+        res = AttackResult(
+            adversaries=jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), res.adversaries, new.adversaries),
+            returns=jnp.concatenate([res.returns, new.returns], axis=1), selection=selection, valid=valid,
+            strongest=jnp.argmin(jnp.where(valid, selection, jnp.inf), axis=1))
+    return res
 
 
 def budget_from_curve(steps: list[int], ret: np.ndarray, tolerance: float = 0.005) -> int | None:
@@ -178,3 +246,6 @@ def budget_from_curve(steps: list[int], ret: np.ndarray, tolerance: float = 0.00
         if all(ok[i:]):
             return int(steps_a[i])
     return None
+
+
+CONVERGED_BUDGET = AttackBudget(iterations=400, rounds=3, per_alpha=((0.6, 220),))

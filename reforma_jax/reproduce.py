@@ -256,17 +256,25 @@ def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: lis
 
 
 def _evaluate(ctx: Context, cfg: TrainConfig, policies: Any, fixed: tuple[str, ...],
-              learned: list[tuple[str, float]], store: Store) -> dict[str, list]:
+              learned: list[tuple[str, float]], store: Store, log: Callable[[str], None] = lambda _: None
+              ) -> dict[str, list]:
     return evaluate.evaluate_policies(cfg.task_config(), policies, episodes=ctx.preset.episodes,
                                       seed=ctx.preset.eval_seed, fixed=fixed, learned=learned,
-                                      budget=ctx.preset.budget, log=lambda *_: None, store=store)
+                                      budget=ctx.preset.budget, log=log, store=store)
 
 
 def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[str, ...],
               learned: list[tuple[str, float]], stage: str) -> Unit:
     def run(progress: Callable[[float], None]) -> None:
         c, policies = evaluate.load_run(d)
-        _evaluate(ctx, c, policies, fixed, learned, ctx.store)
+        done = [0]
+
+        def after_condition(_line: str) -> None:  # a learned condition is kept: report it, stop here at the deadline
+            done[0] += 1
+            progress(done[0] / max(len(learned), 1))
+            ctx.check_time()
+
+        _evaluate(ctx, c, policies, fixed, learned, ctx.store, log=after_condition)
 
     return Unit(stage, label, _eval_estimate(ctx, cfg, learned, len(fixed)),
                 lambda: _conditions_done(ctx, d, fixed, learned), run)
@@ -484,11 +492,14 @@ def write_report(ctx: Context) -> None:
             lines += [f"![{Path(png).stem}]({png})", ""]
     times = json.loads((ctx.out / "timings.json").read_text()) if (ctx.out / "timings.json").is_file() else {}
     if times:
-        lines += ["## Device time per stage (measured, seconds)", "", "| stage | units | seconds |", "|---|---|---|"]
+        lines += ["## Device time per stage (measured, seconds)", "",
+                  "| stage | units finished | seconds (with the time of units stopped part-way) |", "|---|---|---|"]
         by: dict[str, list[float]] = {}
         for k, v in times.items():
-            by.setdefault(k.split("/", 1)[0], []).append(v)
-        lines += [f"| {s} | {len(v)} | {sum(v):.0f} |" for s, v in by.items()]
+            e = by.setdefault(k.split("/", 1)[0], [0, 0.0])
+            e[0] += not k.endswith(":partial")
+            e[1] += v
+        lines += [f"| {s} | {n:.0f} | {t:.0f} |" for s, (n, t) in by.items()]
     (ctx.out / "report.md").write_text("\n".join(lines) + "\n")
 
 
@@ -515,11 +526,18 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
             ctx.check_time()
             base = bar.n
             t0 = time.perf_counter()
-            u.run(lambda f, base=base, e=est[u.name], bar=bar: bar.update(base + f * e - bar.n))
+            key = f"{stage}/{u.name}"
+            try:
+                u.run(lambda f, base=base, e=est[u.name], bar=bar: bar.update(base + f * e - bar.n))
+            except (Stopped, KeyboardInterrupt):
+                if not u.derived:  # the time a unit stopped part-way took counts when it finishes
+                    times[key + ":partial"] = times.get(key + ":partial", 0.0) + time.perf_counter() - t0
+                    runlog.write_json(_timings_path(ctx), times)
+                raise
             if not u.derived:
-                times[f"{stage}/{u.name}"] = time.perf_counter() - t0
+                times[key] = times.pop(key + ":partial", 0.0) + time.perf_counter() - t0
                 runlog.write_json(_timings_path(ctx), times)
-                computed.append(f"{stage}/{u.name}")
+                computed.append(key)
             bar.update(base + est[u.name] - bar.n)
         bar.close()
     return {"computed": computed, "store_puts": ctx.store.puts, "store_hits": ctx.store.hits}

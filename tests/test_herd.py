@@ -124,15 +124,22 @@ def test_learned_adversary_lowers_frozen_protagonist_return():
     assert r_trained < r_fresh - 0.05
 
 
-def test_one_learned_attack_over_policy_and_adversary_seeds():
-    """`attack.learned_attack`: n fresh adversaries per policy seed in one program, α traced (a second α reuses the
-    compiled program), the strongest picked on the selection episodes and scored on the scoring ones."""
+def _tiny_attack():
+    """A short hover env, 2 untrained policies, a 3-adversary budget of 2 iterations, 8 scoring and 8 selection
+    episodes: the learned attack's tests share this one program shape."""
     env = tasks.make("hover", randomize=False, episode_s=0.5, start_halfwidth=0.1)
     cfg = ppo.PPOConfig(actor_hidden=(16, 16), critic_hidden=(16, 16))
     policies = stack([Policy(networks.init_params(jax.random.PRNGKey(i), tasks.OBS_DIM, 0, tasks.ACT_DIM,
                                                   cfg.network)) for i in range(2)])
     budget = attack.AttackBudget(seeds=3, iterations=2, envs=16, unroll=8, minibatches=2)
     score, select = (jax.random.split(jax.random.PRNGKey(k), 8) for k in (1, 2))
+    return env, policies, budget, score, select
+
+
+def test_one_learned_attack_over_policy_and_adversary_seeds():
+    """`attack.learned_attack`: n fresh adversaries per policy seed in one program, α traced (a second α reuses the
+    compiled program), the strongest picked on the selection episodes and scored on the scoring ones."""
+    env, policies, budget, score, select = _tiny_attack()
     res = attack.learned_attack(env, policies, 0.5, budget, jax.random.split(jax.random.PRNGKey(3), 2), score, select)
     assert res.returns.shape == res.selection.shape == (2, 3) and res.strongest.shape == (2,)
     np.testing.assert_array_equal(np.asarray(res.strongest), np.argmin(np.asarray(res.selection), axis=1))
@@ -185,12 +192,7 @@ def test_more_adversaries_where_their_spread_exceeds_the_limit():
     """DESIGN §8: a policy whose adversaries' selection returns spread more than `spread_limit` gets `seeds` more,
     up to `rounds` rounds, from the same compiled program; round 0 is the single-round attack itself, a policy's
     extra adversaries count only for it, and the strongest is picked among the adversaries that count."""
-    env = tasks.make("hover", randomize=False, episode_s=0.5, start_halfwidth=0.1)
-    cfg = ppo.PPOConfig(actor_hidden=(16, 16), critic_hidden=(16, 16))
-    policies = stack([Policy(networks.init_params(jax.random.PRNGKey(i), tasks.OBS_DIM, 0, tasks.ACT_DIM,
-                                                  cfg.network)) for i in range(2)])
-    one = attack.AttackBudget(seeds=3, iterations=2, envs=16, unroll=8, minibatches=2)
-    score, select = (jax.random.split(jax.random.PRNGKey(k), 8) for k in (1, 2))
+    env, policies, one, score, select = _tiny_attack()
     roots = jax.random.split(jax.random.PRNGKey(3), 2)
     base = attack.learned_attack(env, policies, 0.5, one, roots, score, select)
     spread = np.std(np.asarray(base.selection), axis=1)

@@ -55,7 +55,8 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
     assert not (paper_dir / "tables" / "table3_gate.md").exists()  # --tasks hover
     assert not (paper_dir / "figures" / "fig4_latent_gate.png").exists()
     report = (paper_dir / "report.md").read_text()
-    assert "(paper)" in report and "](figures/fig3_alpha_sweep.png)" in report and "| stage | units |" in report
+    assert "(paper)" in report and "](figures/fig3_alpha_sweep.png)" in report
+    assert "| stage | units finished |" in report
     timings = json.loads((paper_dir / "timings.json").read_text())
     # Table IV's tiny row is Table II's ROLAH run and its conditions a subset of the suite's: found, not computed
     assert {k.split("/")[0] for k in timings} == {"train", "evaluate", "fig3"}
@@ -109,3 +110,44 @@ def test_a_time_limit_stops_cleanly_and_the_same_command_continues(tmp_path, cap
     assert reproduce.main([*argv, "--time-limit", "1e-9"]) == 130
     assert "the same command" in capsys.readouterr().err
     assert not (tmp_path / "tables").exists()
+
+
+def test_a_unit_stopped_part_way_counts_its_time_when_it_finishes(tmp_path):
+    """`execute`: a unit stopped part-way (an evaluation stops between its conditions at the deadline) records its
+    time so far; when the same command finishes it, its time is the sum of both runs, and the report counts it."""
+    ctx = reproduce.Context(out=tmp_path, preset=reproduce.PRESETS["tiny"], controllers=("parity",),
+                            tasks=("hover",), store=reproduce.Store(tmp_path / "store"), methods=("ppo",),
+                            backend="cpu")
+    calls = []
+
+    def run(progress):
+        calls.append(1)
+        progress(0.5)
+        if len(calls) == 1:
+            raise reproduce.Stopped("the time limit was reached")
+
+    unit = reproduce.Unit("evaluate", "u", 1.0, lambda: len(calls) > 1, run)
+    with pytest.raises(reproduce.Stopped):
+        reproduce.execute(ctx, [unit], progress=False)
+    first = json.loads((tmp_path / "timings.json").read_text())
+    assert set(first) == {"evaluate/u:partial"}
+    res = reproduce.execute(ctx, [unit], progress=False)
+    times = json.loads((tmp_path / "timings.json").read_text())
+    assert res["computed"] == ["evaluate/u"] and set(times) == {"evaluate/u"}
+    assert times["evaluate/u"] >= first["evaluate/u:partial"]
+
+
+def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, tmp_path):
+    """Past the deadline, an evaluation unit stops after the learned condition it is in, and that condition is kept:
+    a unit longer than a job's time limit still moves forward at every call."""
+    ctx = reproduce.Context(out=paper_dir, preset=reproduce.PRESETS["tiny"], controllers=("parity",),
+                            tasks=("hover",), store=reproduce.Store(tmp_path / "store"), methods=METHODS,
+                            backend="cpu", deadline=0.0)
+    cfg, d = reproduce.run_of(ctx, "parity", "hover", "rolah")
+    learned = [("learned1x", 0.4), ("learned1.5x", 0.6)]
+    unit = reproduce.eval_unit(ctx, cfg, d, "u", ("none",), learned, "evaluate")
+    seen = []
+    with pytest.raises(reproduce.Stopped):
+        unit.run(seen.append)
+    assert seen == [0.5] and not unit.done()
+    assert ctx.store.puts == 2 * cfg.seeds  # "none" and the first learned condition, every seed

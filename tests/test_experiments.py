@@ -1,0 +1,39 @@
+"""The experiment scripts' arithmetic, on synthetic numbers (the scripts themselves run on a GPU: BENCHMARKS.md)."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import attack_convergence  # noqa: E402
+import profile_train  # noqa: E402
+
+sys.path.pop(0)
+
+
+def test_profile_split_recovers_rollout_and_update():
+    """A phase whose rollout costs 10 s and each PPO epoch 3 s: trained at 4 and 2 epochs, the split gives back 10 s
+    and 12 s, and the rest is the wall time outside every phase's compile and training."""
+    def summary(epochs):
+        train = 10.0 + 3.0 * epochs
+        return {"phase1": {"compile_s": 20.0, "train_s": train}, "compile_s": 25.0, "train_s": train + 4.0,
+                "wall_s": 100.0 + train}
+    r = profile_train.split(summary(4), summary(2), 4)
+    assert r["rollout_s"] == pytest.approx(10.0) and r["update_s"] == pytest.approx(12.0)
+    assert r["compile_s"] == 20.0 and r["rest_s"] == pytest.approx(100.0 - 25.0 - 4.0)
+
+
+def test_convergence_summary_takes_the_strongest_adversary_and_the_rule():
+    """Per α: the strongest adversary of each policy seed, averaged over seeds and runs, then DESIGN §8's rule; the
+    spread is each run's mean std across its adversaries at the last point."""
+    steps = [1, 2, 3, 4, 5, 6, 7, 8]
+    flat_from_4 = [0.9, 0.6, 0.4, 0.3, 0.3, 0.3, 0.3, 0.3]
+    run = {"curves": {"0.4": {"env_steps": steps,  # [segments][S = 1][n = 2]: the second adversary is stronger
+                              "returns": [[[r + 0.1, r]] for r in flat_from_4]}}}
+    res = {"settings": {"alphas": [0.4]}, "runs": {"a": run}}
+    s = attack_convergence.summarize(res, tolerance=0.005)["0.4"]
+    np.testing.assert_allclose(s["strongest_mean"], flat_from_4)
+    assert s["budget_env_steps"] == 6  # 0.75 · 6 = 4.5 lies on the flat part; at 5, 0.75 · 5 = 3.75 does not
+    assert s["adversary_spread_at_end"] == pytest.approx([0.05])

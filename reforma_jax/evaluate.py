@@ -124,10 +124,15 @@ def condition_units(env: tasks.Env, policies: Policy, *, episodes: int, seed: in
     prints = [fingerprint(index(policies, i)) for i in range(seed_count(policies))]
     base = {"kind": "evaluation", "task": dataclasses.asdict(env.cfg), "episodes": episodes, "eval_seed": seed}
     out = {name: [{**base, "policy": fp, "condition": name} for fp in prints] for name in fixed}
-    for name, alpha in learned or ():
-        out[name] = [{**base, "policy": fp, "condition": name, "alpha": alpha, "budget": budget.at(alpha).as_dict()}
-                     for fp in prints]
+    for name, alpha in learned or ():  # not the name: two conditions at one α (Fig. 3's and a table's) are one unit
+        out[name] = [{**base, "policy": fp, "condition": "learned", "alpha": alpha_key(alpha),
+                      "budget": budget.at(alpha).as_dict()} for fp in prints]
     return out
+
+
+def alpha_key(alpha: float) -> float:
+    """α as the attack sees it (a float32): 1.5 × 0.4 and 0.6 are one α."""
+    return float(np.float32(alpha))
 
 
 def pending_units(task_cfg: tasks.TaskConfig, policies: Policy, store: Store, **kw: Any) -> int:

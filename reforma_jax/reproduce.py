@@ -135,7 +135,7 @@ class Context:
     backend: str
     deadline: float | None = None  # perf_counter() past which no unit starts and training stops at a chunk
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
-    counted: set = dataclasses.field(default_factory=set)  # evaluation program shapes the estimates have counted
+    counted: set = dataclasses.field(default_factory=set)  # program shapes and (run, condition) units estimated
 
     def check_time(self) -> None:
         if self.deadline is not None and time.perf_counter() >= self.deadline:
@@ -229,20 +229,26 @@ def fig3_methods() -> tuple[str, ...]:
 
 
 # --- evaluation units ----------------------------------------------------------------------------------------------
-def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, float]], n_fixed: int) -> float:
+def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, float]], fixed: tuple[str, ...],
+                   d: Path | None = None) -> float:
     """Run time of the conditions, plus compiling their two programs (the clean and the learned attack) the first
     time the plan meets this task's policy shape: later runs of that shape reuse them (evaluate.evaluation_env).
     A learned condition counts one round of adversaries at its α's budget (`AttackBudget.at`); a further round,
-    where their spread calls for it, is not foreseen."""
+    where their spread calls for it, is not foreseen. A condition that an earlier unit of the plan evaluates on the
+    same run `d` (Fig. 3's α that are Table II's) is one unit of the store: counted once."""
     r = _rates(ctx)
     b = ctx.preset.budget
     shape = (cfg.task, cfg.controller, cfg.spec.adaptation, cfg.seeds)
     first = shape not in ctx.counted
     ctx.counted.add(shape)
+    new_fixed = [n for n in fixed if d is None or (d, n) not in ctx.counted]
+    new_learned = [a for _, a in learned if d is None or (d, evaluate.alpha_key(a)) not in ctx.counted]
+    if d is not None:
+        ctx.counted.update([(d, n) for n in fixed] + [(d, evaluate.alpha_key(a)) for _, a in learned])
     clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
-    attack_steps = sum(b.at(alpha).env_steps for _, alpha in learned) * b.seeds * cfg.seeds
+    attack_steps = sum(b.at(alpha).env_steps for alpha in new_learned) * b.seeds * cfg.seeds
     rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
-    return n_fixed * clean + attack_steps / rate + (r["eval_compile"] if first else 0.0)
+    return len(new_fixed) * clean + attack_steps / rate + (r["eval_compile"] if first else 0.0)
 
 
 def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: list[tuple[str, float]]) -> bool:
@@ -276,7 +282,7 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
 
         _evaluate(ctx, c, policies, fixed, learned, ctx.store, log=after_condition)
 
-    return Unit(stage, label, _eval_estimate(ctx, cfg, learned, len(fixed)),
+    return Unit(stage, label, _eval_estimate(ctx, cfg, learned, fixed, d),
                 lambda: _conditions_done(ctx, d, fixed, learned), run)
 
 
@@ -336,7 +342,7 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
         units.append(derived("fig3", "fig3_alpha_sweep", lambda: write_fig3(ctx)))
     if "fig4" in stages and "gate" in ctx.tasks:
         cfg, d = run_of(ctx, c0, "gate", "reforma")
-        fig4_s = _eval_estimate(ctx, cfg, [("fig4", ALPHA_TRAIN)], 2) / max(cfg.seeds, 1)
+        fig4_s = _eval_estimate(ctx, cfg, [("fig4", ALPHA_TRAIN)], ("staircase", "calibration")) / max(cfg.seeds, 1)
         units.append(Unit("fig4", "fig4_latent_gate",  # its own programs: a longer episode, one policy seed
                           _rates(ctx)["eval_compile"] + fig4_s,
                           lambda: _fig4_data(ctx, d, compute=False) is not None,

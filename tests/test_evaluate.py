@@ -108,7 +108,9 @@ def test_a_stopped_evaluation_resumes_exactly_from_the_store(suite, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         evaluate.evaluate_runs([root / "c"], episodes=8, budget=TINY_BUDGET, log=stop, store=store)
     kept = store.units()
-    assert sorted({u["key"]["condition"] for u in kept}) == sorted({*evaluate.FIXED, "learned1x"})  # 2 seeds each
+    # 2 seeds each; a learned unit is keyed by its α (learned1x: α_train), not by its name
+    assert {(u["key"]["condition"], u["key"].get("alpha")) for u in kept} == {
+        *((n, None) for n in evaluate.FIXED), ("learned", evaluate.alpha_key(evaluate.ALPHA_TRAIN))}
     assert len(kept) == 2 * (len(evaluate.FIXED) + 1)
     none0 = next(u for u in kept if u["key"]["condition"] == "none")
     store.put(none0["key"], {"return": 0.123})  # a sentinel: the resumed evaluation must read it, not recompute
@@ -139,6 +141,12 @@ def test_a_changed_setting_recomputes_only_what_it_changes(suite, tmp_path):
     moved = Store(tmp_path / "store")
     evaluate.evaluate_runs([root / "b"], budget=TINY_BUDGET, store=moved, **kw)
     assert moved.puts == 0
+    # a learned condition is its α, not its name: Fig. 3's α = 0.4 is Table II's learned1x (1.0 × α_train)
+    cfg, policies = evaluate.load_run(root / "a")
+    renamed = Store(tmp_path / "store")
+    evaluate.evaluate_policies(cfg.task_config(), policies, episodes=8, fixed=(), learned=[("learned@0.4", 0.4)],
+                               budget=TINY_BUDGET, store=renamed, log=lambda *_: None)
+    assert renamed.puts == 0 and renamed.hits == 2
 
 
 KILLED_WRITER = """

@@ -153,8 +153,8 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
     The env is the task with α from each condition (not a training range) and the history the policy reads;
     neither changes the episodes' draws, so every method sees the same drones, starts and noise. Each policy seed ×
     condition is a unit of the result store (`store`): found units are not computed again (a stopped evaluation
-    resumes), and a unit's adversaries are a named stream of the condition and the policy's fingerprint, so its
-    numbers do not depend on which other seeds or conditions are evaluated with it."""
+    resumes), and a unit's adversaries are a named stream of its α and the policy's fingerprint, so its numbers do
+    not depend on which other seeds or conditions are evaluated with it, nor on the condition's name."""
     store = store or Store(None)
     env, keys, clean = _programs(task_cfg, policies.history_len, episodes, seed)
     dets = condition_units(env, policies, episodes=episodes, seed=seed, fixed=fixed, learned=learned, budget=budget)
@@ -179,7 +179,10 @@ def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes:
         t0 = time.perf_counter()
 
         def attacked(sub: Policy, which: list[int], name=name, alpha=alpha) -> list[dict[str, Any]]:
-            roots = jnp.stack([prng.stream(jax.random.PRNGKey(seed), f"{name}/{prints[i]}") for i in which])
+            # the stream of the unit's key (α and the policy), not of the condition's name: a unit computed under
+            # another name (Fig. 3's α = α_train is Table II's learned1x) is the same numbers
+            roots = jnp.stack([prng.stream(jax.random.PRNGKey(seed), f"learned/{alpha_key(alpha)!r}/{prints[i]}")
+                               for i in which])
             res = attack.learned_attack(env, sub, alpha, budget, roots, keys, selection_keys(seed, budget))
             return [{"return": float(r), "per_adversary": a}
                     for r, a in zip(np.asarray(res.strongest_return), res.per_adversary(), strict=True)]

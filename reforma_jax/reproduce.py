@@ -278,7 +278,8 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
         def after_condition(_line: str) -> None:  # a learned condition is kept: report it, stop here at the deadline
             done[0] += 1
             progress(done[0] / max(len(learned), 1))
-            ctx.check_time()
+            if done[0] < len(learned):  # after the last one the unit is done: it finishes
+                ctx.check_time()
 
         _evaluate(ctx, c, policies, fixed, learned, ctx.store, log=after_condition)
 
@@ -393,7 +394,8 @@ def write_table4(ctx: Context) -> dict[str, Any]:
     res = {"table": "table4", "settings": {"task": "hover", "controller": ctx.controllers[0],
                                            "preset": p.train_preset, "seeds": p.table4_seeds, "steps": p.steps,
                                            "episodes": p.episodes, "eval_seed": p.eval_seed,
-                                           "alpha_train": ALPHA_TRAIN, "attack_budget": p.budget.as_dict()},
+                                           "alpha_train": ALPHA_TRAIN,
+                                           "attack_budget": p.budget.at(ALPHA_TRAIN).as_dict()},
            "configs": configs, "skipped": [],
            "paper": [{"herd_size": m, "worst_k": k, **dict(zip(paper.TABLE4_CONDITIONS, v, strict=True))}
                      for (m, k), v in paper.TABLE4_PAPER.items()], "provenance": _provenance(ctx, "table4_hover")}

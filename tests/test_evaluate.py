@@ -129,7 +129,7 @@ def test_a_changed_setting_recomputes_only_what_it_changes(suite, tmp_path):
     root, _ = suite
     kw = dict(episodes=8, log=lambda *_: None, literal=False)
     first = Store(tmp_path / "store")
-    evaluate.evaluate_runs([root / "a"], budget=TINY_BUDGET, store=first, **kw)
+    got = evaluate.evaluate_runs([root / "a"], budget=TINY_BUDGET, store=first, **kw)
     assert first.hits == 0 and first.puts == 2 * (len(evaluate.FIXED) + 3)
     same = Store(tmp_path / "store")  # a second identical call computes nothing
     evaluate.evaluate_runs([root / "a"], budget=TINY_BUDGET, store=same, **kw)
@@ -147,6 +147,9 @@ def test_a_changed_setting_recomputes_only_what_it_changes(suite, tmp_path):
     evaluate.evaluate_policies(cfg.task_config(), policies, episodes=8, fixed=(), learned=[("learned@0.4", 0.4)],
                                budget=TINY_BUDGET, store=renamed, log=lambda *_: None)
     assert renamed.puts == 0 and renamed.hits == 2
+    fresh = evaluate.evaluate_policies(cfg.task_config(), policies, episodes=8, fixed=(),  # no store: computed
+                                       learned=[("learned@0.4", 0.4)], budget=TINY_BUDGET, log=lambda *_: None)
+    assert fresh["learned@0.4"] == got["runs"][0]["conditions"]["learned1x"]["per_seed"]  # the same numbers
 
 
 KILLED_WRITER = """

@@ -232,3 +232,21 @@ def test_attack_budget_per_alpha():
         attack.AttackBudget(per_alpha=((0.6, 0),))
     with pytest.raises(ValueError, match="rounds"):
         attack.AttackBudget(rounds=0)
+
+
+def test_merged_rounds_pick_the_strongest_among_the_adversaries_that_count():
+    """`attack.merge_rounds`: a later round's adversaries count only for the policies that called for it, even where
+    one of them is the strongest of all (policy 0 here: 0.1 in the new round, but only its own 0.4 counts)."""
+    def result(sel):
+        sel = jnp.asarray(sel)
+        return attack.AttackResult(adversaries={"w": jnp.zeros(sel.shape + (1,))}, returns=sel + 1.0,
+                                   selection=sel, strongest=jnp.argmin(sel, axis=1),
+                                   valid=jnp.ones(sel.shape, bool))
+
+    merged = attack.merge_rounds(result([[0.5, 0.4, 0.6], [0.5, 0.4, 0.6]]), result([[0.1, 0.2, 0.3]] * 2),
+                                 np.array([False, True]))
+    np.testing.assert_array_equal(np.asarray(merged.strongest), [1, 3])
+    np.testing.assert_allclose(np.asarray(merged.strongest_return), [1.4, 1.1])
+    assert merged.adversaries["w"].shape == (2, 6, 1)
+    assert [len(a) for a in merged.per_adversary()] == [3, 6]
+

@@ -15,6 +15,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 
 import jax
 import pytest
@@ -58,8 +59,9 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
     assert "(paper)" in report and "](figures/fig3_alpha_sweep.png)" in report
     assert "| stage | units finished |" in report
     timings = json.loads((paper_dir / "timings.json").read_text())
-    # Table IV's tiny row is Table II's ROLAH run and its conditions a subset of the suite's: found, not computed
-    assert {k.split("/")[0] for k in timings} == {"train", "evaluate", "fig3"}
+    # Table IV's tiny row is Table II's ROLAH run and its conditions a subset of the suite's, and Fig. 3's tiny α
+    # (1 and 1.5 × α_train) are the suite's learned conditions (a unit is its α): found, not computed
+    assert {k.split("/")[0] for k in timings} == {"train", "evaluate"}
 
     assert reproduce.main(["--out", str(paper_dir), *ARGS]) == 0
     out = capsys.readouterr().out
@@ -123,6 +125,7 @@ def test_a_unit_stopped_part_way_counts_its_time_when_it_finishes(tmp_path):
     def run(progress):
         calls.append(1)
         progress(0.5)
+        time.sleep(0.2 if len(calls) == 1 else 0.1)
         if len(calls) == 1:
             raise reproduce.Stopped("the time limit was reached")
 
@@ -130,11 +133,11 @@ def test_a_unit_stopped_part_way_counts_its_time_when_it_finishes(tmp_path):
     with pytest.raises(reproduce.Stopped):
         reproduce.execute(ctx, [unit], progress=False)
     first = json.loads((tmp_path / "timings.json").read_text())
-    assert set(first) == {"evaluate/u:partial"}
+    assert set(first) == {"evaluate/u:partial"} and first["evaluate/u:partial"] >= 0.2
     res = reproduce.execute(ctx, [unit], progress=False)
     times = json.loads((tmp_path / "timings.json").read_text())
     assert res["computed"] == ["evaluate/u"] and set(times) == {"evaluate/u"}
-    assert times["evaluate/u"] >= first["evaluate/u:partial"]
+    assert times["evaluate/u"] >= first["evaluate/u:partial"] + 0.1  # both runs
 
 
 def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, tmp_path):
@@ -151,3 +154,7 @@ def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, t
         unit.run(seen.append)
     assert seen == [0.5] and not unit.done()
     assert ctx.store.puts == 2 * cfg.seeds  # "none" and the first learned condition, every seed
+    # past the deadline still, a unit whose last condition is kept finishes: it does not stop after its work
+    last = reproduce.eval_unit(ctx, cfg, d, "v", ("none",), learned[:1], "evaluate")
+    last.run(seen.append)
+    assert last.done() and seen == [0.5, 1.0]

@@ -223,14 +223,19 @@ def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: A
         more = _spread(np.asarray(res.selection), np.asarray(res.valid)) > budget.spread_limit
         if not more.any():
             break
-        new = one_round(r)
-        valid = jnp.concatenate([res.valid, jnp.broadcast_to(jnp.asarray(more)[:, None], new.valid.shape)], axis=1)
-        selection = jnp.concatenate([res.selection, new.selection], axis=1)
-        res = AttackResult(
-            adversaries=jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), res.adversaries, new.adversaries),
-            returns=jnp.concatenate([res.returns, new.returns], axis=1), selection=selection, valid=valid,
-            strongest=jnp.argmin(jnp.where(valid, selection, jnp.inf), axis=1))
+        res = merge_rounds(res, one_round(r), more)
     return res
+
+
+def merge_rounds(res: AttackResult, new: AttackResult, more: np.ndarray) -> AttackResult:
+    """`res` [S, n] and another round `new` [S, n'] → [S, n + n'], where `new`'s adversaries count only for the
+    policies in `more` [S] (bool); the strongest is re-picked among each policy's valid adversaries."""
+    valid = jnp.concatenate([res.valid, jnp.broadcast_to(jnp.asarray(more)[:, None], new.valid.shape)], axis=1)
+    selection = jnp.concatenate([res.selection, new.selection], axis=1)
+    return AttackResult(
+        adversaries=jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=1), res.adversaries, new.adversaries),
+        returns=jnp.concatenate([res.returns, new.returns], axis=1), selection=selection, valid=valid,
+        strongest=jnp.argmin(jnp.where(valid, selection, jnp.inf), axis=1))
 
 
 def budget_from_curve(steps: list[int], ret: np.ndarray, tolerance: float = 0.005) -> int | None:

@@ -11,13 +11,15 @@ every later point of the curve. It is one budget for every policy and method, pe
     python experiments/attack_convergence.py --runs RUN --preset tiny --out /tmp/conv     # CPU smoke run
 
 Writes `attack_convergence.{json,png}` to --out (every curve, each policy seed × adversary seed, and the budget
-per α) and prints the budget per α.
+per α) and prints the budget per α. Every α of a run trains in one program. The JSON is written after each run, and
+the same command continues a stopped study: runs already in --out's JSON (same settings) are kept, not redone.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import json
 import sys
 import time
 from pathlib import Path
@@ -41,8 +43,9 @@ DEFAULTS = {"gpu": dict(envs=2048, unroll=32, minibatches=4, every=20, segments=
 
 @functools.lru_cache(maxsize=8)
 def segment_program(env: Any, ppo_cfg: Any, envs: int, unroll: int, every: int) -> Any:
-    """(policies [S], adversaries [S, n], keys [S, n], score keys [E], α) → (adversaries trained `every` more
-    iterations, their attacked returns [S, n] on the score keys); one program, vmapped over policies × adversaries."""
+    """(policies [S], adversaries [A, S, n], keys [A, S, n], score keys [E], α [A]) → (adversaries trained `every`
+    more iterations, their attacked returns [A, S, n] on the score keys); one program, vmapped over α × policies ×
+    adversaries (α is data, so every α of the study trains side by side)."""
     train_seg = attack.make_attack(env, ppo_cfg, envs, unroll, every)
 
     def per_policy(policy, advs, keys, score_keys, alpha):
@@ -50,28 +53,34 @@ def segment_program(env: Any, ppo_cfg: Any, envs: int, unroll: int, every: int) 
         ret = jax.vmap(lambda a: jnp.mean(attack.attacked_returns(env, policy, a, score_keys, alpha)))(trained.params)
         return trained, ret
 
-    return jax.jit(jax.vmap(per_policy, in_axes=(0, 0, 0, None, None)))
+    per_alpha = jax.vmap(per_policy, in_axes=(0, 0, 0, None, None))
+    return jax.jit(jax.vmap(per_alpha, in_axes=(None, 0, 0, None, 0)))
 
 
-def curve(env: Any, policies: Any, alpha: float, k: dict[str, Any], seed: int) -> dict[str, Any]:
-    """The attacked return of each policy seed × adversary seed after every segment of training."""
+def curves(env: Any, policies: Any, alphas: list[float], k: dict[str, Any], seed: int) -> dict[str, Any]:
+    """Per α: the attacked return of each policy seed × adversary seed after every segment of training. Each α's
+    adversaries have their own streams (the same as when that α is studied alone)."""
     ppo_cfg = attack.AttackBudget(minibatches=k["minibatches"]).ppo
     program = segment_program(env, ppo_cfg, k["envs"], k["unroll"], k["every"])
     root = jax.random.PRNGKey(seed)
     prints = [fingerprint(index(policies, i)) for i in range(evaluate.seed_count(policies))]
-    roots = [prng.stream(root, f"convergence/{alpha:g}/{fp}") for fp in prints]
-    advs = stack([attack.fresh_adversaries(prng.stream(r, "init"), k["adv_seeds"], ppo_cfg) for r in roots])
+    roots = [[prng.stream(root, f"convergence/{alpha:g}/{fp}") for fp in prints] for alpha in alphas]  # [A][S]
+    advs = stack([stack([attack.fresh_adversaries(prng.stream(r, "init"), k["adv_seeds"], ppo_cfg) for r in rs])
+                  for rs in roots])
     score = jax.random.split(prng.stream(root, "convergence/episodes"), k["episodes"])
     out, t0 = [], time.perf_counter()
     for s in range(k["segments"]):
-        keys = jnp.stack([jax.random.split(prng.stream(r, f"segment{s}"), k["adv_seeds"]) for r in roots])
-        advs, ret = program(policies, advs, keys, score, jnp.float32(alpha))
-        out.append(np.asarray(ret).tolist())
-        print(f"  α = {alpha:g}, {(s + 1) * k['every'] * k['envs'] * k['unroll']:,} env steps: strongest "
-              f"{np.asarray(ret).min(1).mean():.3f}, mean {np.asarray(ret).mean():.3f} "
-              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        keys = jnp.stack([jnp.stack([jax.random.split(prng.stream(r, f"segment{s}"), k["adv_seeds"]) for r in rs])
+                          for rs in roots])
+        advs, ret = program(policies, advs, keys, score, jnp.float32(alphas))
+        ret = np.asarray(ret)
+        out.append(ret)
+        steps = (s + 1) * k["every"] * k["envs"] * k["unroll"]
+        print(f"  {steps:,} env steps ({time.perf_counter() - t0:.0f} s): strongest " + ", ".join(
+            f"α = {a:g} {ret[i].min(1).mean():.3f}" for i, a in enumerate(alphas)), flush=True)
     steps = [(s + 1) * k["every"] * k["envs"] * k["unroll"] for s in range(k["segments"])]
-    return {"env_steps": steps, "returns": out}  # returns: [segments][S][n]
+    return {f"{a:g}": {"env_steps": steps, "returns": [o[i].tolist() for o in out]}  # returns: [segments][S][n]
+            for i, a in enumerate(alphas)}
 
 
 def summarize(res: dict[str, Any], tolerance: float) -> dict[str, Any]:
@@ -149,7 +158,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                      "tolerance": args.tolerance, "seed": args.seed}, "runs": {}}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if (prev := out / "attack_convergence.json").exists():  # a stopped study continues: its finished runs stay
+        kept = json.loads(prev.read_text())
+        if kept.get("settings") != res["settings"]:
+            ap.error(f"{prev} holds a study with other settings ({kept.get('settings')}); give another --out")
+        res["runs"] = kept["runs"]
+        res["summary"] = summarize(res, args.tolerance)
     for d in args.runs:
+        if any(r["run_dir"] == str(d) for r in res["runs"].values()):
+            print(f"{d}: already in {prev}", flush=True)
+            continue
         try:
             cfg, policies = evaluate.load_run(d)
         except Exception as e:  # a run dir that is not finished or not a run: a clear line, not a traceback
@@ -160,7 +178,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         label = f"{cfg.task}/{cfg.method}/{cfg.controller}"
         print(f"{label} ({d}): {n} policy seed(s)", flush=True)
         res["runs"][label] = {"run_dir": str(d), "policy_seeds": n,
-                              "curves": {f"{a:g}": curve(env, policies, a, k, args.seed) for a in alphas}}
+                              "curves": curves(env, policies, alphas, k, args.seed)}
         res["summary"] = summarize(res, args.tolerance)
         write_json(out / "attack_convergence.json", res)  # after every run: a stopped study keeps what it made
     plot(res, out / "attack_convergence.png")

@@ -37,7 +37,7 @@ from reforma_jax import checkpoint, prng, rundir, tasks
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
 from reforma_jax.policy import Policy, act_fn, fingerprint, load_policy
 from reforma_jax.rl import attack, rollout
-from reforma_jax.rl.attack import AttackBudget
+from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.runlog import check_writable, write_json
 from reforma_jax.store import Store, default_root
 from reforma_jax.tasks.oracle import episode_oracle
@@ -128,11 +128,6 @@ def condition_units(env: tasks.Env, policies: Policy, *, episodes: int, seed: in
         out[name] = [{**base, "policy": fp, "condition": "learned", "alpha": alpha_key(alpha),
                       "budget": budget.at(alpha).as_dict()} for fp in prints]
     return out
-
-
-def alpha_key(alpha: float) -> float:
-    """α as the attack sees it (a float32): 1.5 × 0.4 and 0.6 are one α."""
-    return float(np.float32(alpha))
 
 
 def pending_units(task_cfg: tasks.TaskConfig, policies: Policy, store: Store, **kw: Any) -> int:

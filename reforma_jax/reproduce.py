@@ -38,7 +38,7 @@ import numpy as np
 from reforma_jax import evaluate, methods, paper, runlog
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig, build_config
 from reforma_jax.rl import attack
-from reforma_jax.rl.attack import AttackBudget
+from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rundir import RunDir
 from reforma_jax.store import Store, digest
@@ -90,11 +90,12 @@ PRESETS = {
 # ("compile", "compile_phase2") and one policy shape's evaluation programs ("eval_compile"); seconds per training
 # phase outside compiling and training ("phase_overhead": the periodic and final evaluations, checkpoints, export).
 # GPU: one NVIDIA H200, 10 vmapped seeds, the train stage of parity hover (BENCHMARKS.md, "Reproducing the paper");
-# the attack rates from the convergence study's segments on the same GPU ("Attack convergence"), the clean
-# evaluation's from "Evaluation cost". CPU: 2 cores, the tiny plan (BENCHMARKS.md, "Reproducing the paper"), where
+# the attack rates from experiments/profile_attack.py at the evaluation's shape (10 policies × 3 adversaries × 2048
+# envs; trained PPO and REFORMA policies, "Where the attack's time goes"), the clean evaluation's from "Evaluation
+# cost". CPU: 2 cores, the tiny plan (BENCHMARKS.md, "Reproducing the paper"), where
 # compiling is nearly all of it (its overhead is counted in "compile").
 RATES = {"gpu": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
-                 "attack": 6.5e6, "attack_adapt": 3.1e6, "eval": 1.0e7,
+                 "attack": 1.44e7, "attack_adapt": 4.5e6, "eval": 1.0e7,
                  "compile": 45.0, "compile_phase2": 20.0, "eval_compile": 30.0, "phase_overhead": 25.0},
          "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "herd_adapt": 2.5e4, "phase2": 1.0e4,
                  "attack": 5.0e4, "attack_adapt": 5.0e4, "eval": 5.0e4,
@@ -132,7 +133,7 @@ class Context:
     tasks: tuple[str, ...]
     store: Store
     methods: tuple[str, ...]
-    backend: str
+    backend: str  # whose RATES the estimates use: this machine's backend, or --estimate-for
     deadline: float | None = None  # perf_counter() past which no unit starts and training stops at a chunk
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     counted: set = dataclasses.field(default_factory=set)  # program shapes and (run, condition) units estimated
@@ -242,13 +243,23 @@ def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, floa
     first = shape not in ctx.counted
     ctx.counted.add(shape)
     new_fixed = [n for n in fixed if d is None or (d, n) not in ctx.counted]
-    new_learned = [a for _, a in learned if d is None or (d, evaluate.alpha_key(a)) not in ctx.counted]
+    new_learned = [a for _, a in learned if d is None or (d, alpha_key(a)) not in ctx.counted]
     if d is not None:
-        ctx.counted.update([(d, n) for n in fixed] + [(d, evaluate.alpha_key(a)) for _, a in learned])
+        ctx.counted.update([(d, n) for n in fixed] + [(d, alpha_key(a)) for _, a in learned])
     clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
     attack_steps = sum(b.at(alpha).env_steps for alpha in new_learned) * b.seeds * cfg.seeds
     rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
     return len(new_fixed) * clean + attack_steps / rate + (r["eval_compile"] if first else 0.0)
+
+
+def _fig4_estimate(ctx: Context, cfg: TrainConfig) -> float:
+    """Fig. 4 is one policy seed: its fresh adversaries at α_train (one round), the staircase and calibration
+    episodes, and compiling their own programs (a longer episode, one policy)."""
+    r, p = _rates(ctx), ctx.preset
+    attack_s = p.budget.at(ALPHA_TRAIN).env_steps * p.budget.seeds / r["attack_adapt"]
+    staircase_steps = p.fig4_episodes[0] * len(p.fig4_levels) * p.fig4_every
+    calibration_steps = p.fig4_episodes[1] * cfg.task_config().max_steps
+    return r["eval_compile"] + attack_s + (staircase_steps + calibration_steps) / r["eval"]
 
 
 def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: list[tuple[str, float]]) -> bool:
@@ -343,9 +354,7 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
         units.append(derived("fig3", "fig3_alpha_sweep", lambda: write_fig3(ctx)))
     if "fig4" in stages and "gate" in ctx.tasks:
         cfg, d = run_of(ctx, c0, "gate", "reforma")
-        fig4_s = _eval_estimate(ctx, cfg, [("fig4", ALPHA_TRAIN)], ("staircase", "calibration")) / max(cfg.seeds, 1)
-        units.append(Unit("fig4", "fig4_latent_gate",  # its own programs: a longer episode, one policy seed
-                          _rates(ctx)["eval_compile"] + fig4_s,
+        units.append(Unit("fig4", "fig4_latent_gate", _fig4_estimate(ctx, cfg),
                           lambda: _fig4_data(ctx, d, compute=False) is not None,
                           lambda _p: write_fig4(ctx, d)))
     if "report" in stages:
@@ -599,6 +608,9 @@ def main(argv: list[str] | None = None) -> int:
                          "and 4 always use the methods with an adaptation module)")
     ap.add_argument("--only", default=None, help=f"stages or artifacts, e.g. table2,fig3 ({', '.join(ONLY)})")
     ap.add_argument("--dry-run", action="store_true", help="print the plan with estimated device time; run nothing")
+    ap.add_argument("--estimate-for", choices=("gpu", "cpu"), default=None,
+                    help="whose measured rates the estimates use (default: this machine's backend), e.g. a GPU "
+                         "run's --dry-run on a laptop")
     ap.add_argument("--time-limit", type=float, default=None, metavar="S",
                     help="stop cleanly after S seconds (a job's limit); the same command continues")
     ap.add_argument("--no-cache", action="store_true", help="no persistent XLA compilation cache")
@@ -646,7 +658,7 @@ def main(argv: list[str] | None = None) -> int:
 
         enable()
     ctx = Context(out=out, preset=preset, controllers=controllers, tasks=only_tasks or TASKS,
-                  store=Store(out / "store"), methods=chosen, backend=backend,
+                  store=Store(out / "store"), methods=chosen, backend=args.estimate_for or backend,
                   deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit)
     units = plan(ctx, stages)
     print(dry_run(ctx, units), flush=True)

@@ -11,19 +11,25 @@ from reforma_jax.rl import attack
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_the_default_budget_follows_the_committed_convergence_curve():
-    res = json.loads((ROOT / attack.CONVERGED_BUDGET_CURVE).read_text())
-    b, s = attack.CONVERGED_BUDGET, res["settings"]
-    per_iter = s["envs"] * s["unroll"]
-    assert (b.envs, b.unroll, b.minibatches, b.seeds) == (s["envs"], s["unroll"], s["minibatches"], s["adv_seeds"])
+def test_the_default_budget_follows_the_committed_convergence_curves():
+    b = attack.CONVERGED_BUDGET
     assert evaluate.DEFAULT_BUDGET == b
-    for alpha in s["alphas"]:
-        curve = res["summary"][f"{alpha:g}"]
-        got = attack.budget_from_curve(curve["env_steps"], np.asarray(curve["strongest_mean"]), s["tolerance"])
-        assert got == curve["budget_env_steps"]  # the summary is the rule applied to the curves
-        if got is not None:  # converged within the curve: the budget is the rule's
-            assert b.at(alpha).iterations * per_iter == got
-        else:  # not converged: the longest attack measured
-            assert b.at(alpha).iterations * per_iter == curve["env_steps"][-1]
-    assert b.iterations * per_iter == max(res["summary"][f"{s['alphas'][0]:g}"]["env_steps"])
+    studied, longest = set(), 0
+    for path in attack.CONVERGED_BUDGET_CURVES:
+        res = json.loads((ROOT / path).read_text())
+        s = res["settings"]
+        per_iter = s["envs"] * s["unroll"]
+        assert (b.envs, b.unroll, b.minibatches, b.seeds) == (s["envs"], s["unroll"], s["minibatches"], s["adv_seeds"])
+        for alpha in s["alphas"]:
+            curve = res["summary"][f"{alpha:g}"]
+            got = attack.budget_from_curve(curve["env_steps"], np.asarray(curve["strongest_mean"]), s["tolerance"])
+            assert got == curve["budget_env_steps"]  # the summary is the rule applied to the curves
+            if got is not None:  # converged within the curve: the budget is the rule's
+                assert b.at(alpha).iterations * per_iter == got
+            else:  # not converged: the longest attack measured
+                assert b.at(alpha).iterations * per_iter == curve["env_steps"][-1]
+            studied.add(attack.alpha_key(alpha))
+            longest = max(longest, curve["env_steps"][-1] // per_iter)
+    assert {attack.alpha_key(a) for a, _ in b.per_alpha} <= studied  # no per-α budget without its curve
+    assert b.iterations == longest  # an α no study measured takes the longest attack measured
     assert b.rounds >= 2 and b.spread_limit == 0.01  # DESIGN §8: more adversaries where the spread exceeds 0.01

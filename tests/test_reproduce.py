@@ -104,6 +104,17 @@ def test_bad_input_names_itself(tmp_path, capsys, argv, message):
         reproduce.main(["--out", str(tmp_path), *argv])
     assert e.value.code == 2 and message in capsys.readouterr().err
 
+def test_a_dry_run_plans_for_another_device(tmp_path, capsys):
+    """`--estimate-for gpu` on a CPU: the GPU preset's plan with the GPU's measured rates, far below the CPU's."""
+    def total(device):
+        argv = ["--out", str(tmp_path), "--dry-run", "--preset", "gpu", "--only", "table2", "--controllers", "parity"]
+        assert reproduce.main([*argv, "--estimate-for", device]) == 0
+        return float(re.search(r"\| all \| \d+ \| \| (\d+) \(", capsys.readouterr().out).group(1))
+    gpu, cpu = total("gpu"), total("cpu")
+    assert 0 < gpu < cpu / 10
+    assert not (tmp_path / "runs").exists()
+
+
 
 def test_a_time_limit_stops_cleanly_and_the_same_command_continues(tmp_path, capsys):
     """A limit that expires before the first unit: exit 130, a line saying how to continue, and nothing half-made

@@ -70,6 +70,12 @@ def attacked_returns(env: tasks.Env, policy: pol.Policy, adversary: ACParams, ke
     return rollout.episode_returns(env, pol.act_fn(policy), keys, adversary=adv, alpha=alpha)
 
 
+def alpha_key(alpha: float) -> float:
+    """α as the attack sees it (a float32, traced into the program): 1.5 × 0.4 and 0.6 are one α, for the per-α
+    budget and for the result store alike."""
+    return float(np.float32(alpha))
+
+
 @dataclasses.dataclass(frozen=True)
 class AttackBudget:
     """The learned adversary's budget: `seeds` fresh adversaries per policy and α, each trained for `iterations` PPO
@@ -105,9 +111,10 @@ class AttackBudget:
                              f"minibatches = {self.minibatches}")
 
     def at(self, alpha: float) -> AttackBudget:
-        """The budget of one α: `per_alpha`'s iterations where it names α (to 1e-6), else `iterations`. The result
-        has no `per_alpha`, so an α's result-store key does not change when another α's budget does."""
-        its = next((int(it) for a, it in self.per_alpha if abs(float(a) - float(alpha)) < 1e-6), self.iterations)
+        """The budget of one α: `per_alpha`'s iterations where it names α (as the attack sees it, `alpha_key`), else
+        `iterations`. The result has no `per_alpha`, so an α's result-store key does not change when another α's
+        budget does."""
+        its = next((int(it) for a, it in self.per_alpha if alpha_key(a) == alpha_key(alpha)), self.iterations)
         return dataclasses.replace(self, iterations=its, per_alpha=())
 
     @property
@@ -125,13 +132,18 @@ class AttackBudget:
         return {**d, "env_steps_per_adversary": self.env_steps}
 
 
-# The evaluation budget, from the committed convergence study (DESIGN §8's rule, `budget_from_curve`, applied to
-# experiments/results/figures/attack_convergence_long.json: 3 fresh adversaries against 2 policy seeds each of PPO,
-# ROLAH and REFORMA on parity hover, 2048 envs × 32 steps per iteration; tests/test_attack_budget.py checks these
-# numbers against that file). At 1.5 α_train (0.6) the rule holds from 220 iterations (14.4M env steps). At α_train
-# it does not hold within the 400 iterations trained (26.2M: the last quarter still lowers the return by 0.008), so
-# α_train and every α the study did not measure take all 400: the longest attack measured, not a converged one.
-CONVERGED_BUDGET_CURVE = "experiments/results/figures/attack_convergence_long.json"
+# The evaluation budget, from the committed convergence studies (DESIGN §8's rule, `budget_from_curve`; 3 fresh
+# adversaries against 2 policy seeds each of PPO, ROLAH and REFORMA on parity hover, 2048 envs × 32 steps per
+# iteration, to 26.2M env steps; tests/test_attack_budget.py checks these numbers against the files):
+# - attack_convergence_long.json (α_train and 1.5 α_train): at 0.6 the rule holds from 220 iterations (14.4M env
+#   steps); at α_train = 0.4 it does not hold within the 400 iterations trained (the last quarter still lowers the
+#   return by 0.008);
+# - attack_convergence_alphas.json (0.5 α_train and the paper's literal α): at 0.005, 0.01 and 0.015 the curve is flat
+#   from its first points, and the rule holds from 40 iterations (2.6M); at 0.2 it does not hold within 400.
+# Where the rule does not hold (0.2, 0.4) and at every α no study measured, the budget is all 400 iterations: the
+# longest attack measured, not a converged one.
+CONVERGED_BUDGET_CURVES = ("experiments/results/figures/attack_convergence_long.json",
+                           "experiments/results/figures/attack_convergence_alphas.json")
 
 
 @flax.struct.dataclass
@@ -172,7 +184,7 @@ def make_learned_attack(env: tasks.Env, budget: AttackBudget, score_episodes: in
                           select_episodes)
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=64)
 def _round_program(env: tasks.Env, budget: AttackBudget, score_episodes: int, select_episodes: int) -> Any:
     train_one = make_attack(env, budget.ppo, budget.envs, budget.unroll, budget.iterations)
 
@@ -253,4 +265,5 @@ def budget_from_curve(steps: list[int], ret: np.ndarray, tolerance: float = 0.00
     return None
 
 
-CONVERGED_BUDGET = AttackBudget(iterations=400, rounds=3, per_alpha=((0.6, 220),))
+CONVERGED_BUDGET = AttackBudget(iterations=400, rounds=3,
+                                per_alpha=((0.6, 220), (0.005, 40), (0.01, 40), (0.015, 40)))

@@ -6,6 +6,7 @@
   C. gate, 10 vmapped seeds: final returns and learning curve.
 
     PYTHONUNBUFFERED=1 python experiments/bench_train.py [--steps 3e7] [--out DIR]
+    python experiments/bench_train.py --only-a --cache /tmp/xla     # twice: cold, then warm compilation cache
 
 Writes every run directory (metrics.jsonl, evals.json, learning_curve.png, summary.json) under --out and prints a
 markdown table last.
@@ -35,7 +36,14 @@ def main() -> None:
     ap.add_argument("--out", default=os.environ.get("OUT", "bench_out"))
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--rolah", action="store_true", help="also ROLAH on hover, 1 seed, same budget")
+    ap.add_argument("--only-a", action="store_true", help="run A only (the time to 0.88)")
+    ap.add_argument("--cache", default=None, metavar="DIR",
+                    help="persistent XLA compilation cache in DIR (run twice: the second run is the warm-cache time)")
     args = ap.parse_args()
+    if args.cache:
+        from reforma_jax.xla_cache import enable
+
+        enable(args.cache)
     out = Path(args.out)
     extra = {k: parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     results = {"versions": versions(), "runs": {}}
@@ -54,6 +62,11 @@ def main() -> None:
 
     a = go("hover_1seed_eval", task="hover", seeds=1, eval_every=1)
     hit = next((e for e in a["evals"] if e["return_per_seed"][0] >= 0.88), None)
+    if args.only_a:
+        reached = (f"0.88 after {hit['env_steps']:,} env steps: {hit['train_s']:.1f} s of compile + training" if hit
+                   else "0.88 not reached")
+        print(f"compile {a['compile_s']:.1f} s; {reached} (cache: {args.cache or 'off'})")
+        return
     b = go(f"hover_{args.seeds}seeds", task="hover", seeds=args.seeds)
     c = go(f"gate_{args.seeds}seeds", task="gate", seeds=args.seeds) if "gate" in args.tasks else None
     r = go("hover_rolah_1seed", task="hover", seeds=1, method="rolah", eval_every=1) if args.rolah else None

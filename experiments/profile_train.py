@@ -31,14 +31,19 @@ from reforma_jax.runlog import versions, write_json
 from reforma_jax.train import run
 
 
+def epoch_split(t_full: float, t_half: float, epochs: int) -> tuple[float, float]:
+    """Seconds of one program trained at `epochs` and at `epochs // 2` PPO epochs, same budget → (rollout s, update
+    s) at `epochs`: one epoch costs the difference over the epochs dropped, the rollout is the rest."""
+    update = (t_full - t_half) / (epochs - epochs // 2) * epochs
+    return t_full - update, update
+
+
 def split(full: dict[str, Any], half: dict[str, Any], epochs: int) -> dict[str, float]:
     """Two runs' summaries (at `epochs` and `epochs // 2` PPO epochs) → seconds of phase 1's compile, rollout and
     update, and of the run's rest, at `epochs`."""
-    per_epoch = (full["phase1"]["train_s"] - half["phase1"]["train_s"]) / (epochs - epochs // 2)
-    update = per_epoch * epochs
-    return {"compile_s": full["phase1"]["compile_s"], "rollout_s": full["phase1"]["train_s"] - update,
-            "update_s": update, "rest_s": full["wall_s"] - full["compile_s"] - full["train_s"],
-            "wall_s": full["wall_s"]}
+    rollout, update = epoch_split(full["phase1"]["train_s"], half["phase1"]["train_s"], epochs)
+    return {"compile_s": full["phase1"]["compile_s"], "rollout_s": rollout, "update_s": update,
+            "rest_s": full["wall_s"] - full["compile_s"] - full["train_s"], "wall_s": full["wall_s"]}
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -26,7 +26,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from profile_train import epoch_split  # experiments/ is on sys.path when a script in it runs
+from profile_train import epoch_split, table  # experiments/ is on sys.path when a script in it runs
 
 from reforma_jax import evaluate, tasks
 from reforma_jax.config import ALPHA_TRAIN
@@ -93,10 +93,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     write_json(Path(args.out) / "profile_attack.json", res)
     print(f"\ndevice: {jax.devices()[0].device_kind}; jax {jax.__version__}; {S} policies × {n} adversaries × "
           f"{args.envs} envs × {args.unroll} steps × {args.iterations} iterations, {E} epochs")
-    print("| compile s | wall s | rollout s | update s | env steps/s | rollout env steps/s |")
-    print("|---|---|---|---|---|---|")
-    print(f"| {c_full:.1f} | {t_full:.2f} | {split['rollout_s']:.2f} | {split['update_s']:.2f} | "
-          f"{split['env_steps_per_s']:.3g} | {split['rollout_env_steps_per_s']:.3g} |")
+    print(table(["compile s", "wall s", "rollout s", "update s", "env steps/s", "rollout env steps/s"],
+                [[f"{c_full:.1f}", f"{t_full:.2f}", f"{rollout_s:.2f}", f"{update_s:.2f}",
+                  f"{split['env_steps_per_s']:.3g}", f"{split['rollout_env_steps_per_s']:.3g}"]]))
     print(json.dumps({"split": split}))
     return res
 

@@ -38,6 +38,11 @@ def epoch_split(t_full: float, t_half: float, epochs: int) -> tuple[float, float
     return t_full - update, update
 
 
+def table(header: list[str], rows: list[list[str]]) -> str:
+    """A markdown table (what the profile scripts print last)."""
+    return "\n".join("| " + " | ".join(r) + " |" for r in [header, ["---"] * len(header), *rows])
+
+
 def split(full: dict[str, Any], half: dict[str, Any], epochs: int) -> dict[str, float]:
     """Two runs' summaries (at `epochs` and `epochs // 2` PPO epochs) → seconds of phase 1's compile, rollout and
     update, and of the run's rest, at `epochs`."""
@@ -82,11 +87,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     write_json(out / "profile_train.json", res)
     print(f"\ndevice: {jax.devices()[0].device_kind}; jax {jax.__version__}; preset {args.preset}; "
           f"{int(args.steps):,} env steps/seed × {args.seeds} seeds, task {args.task} (phase 1)")
-    print("| method | compile s | rollout s | update s | rest s | wall s |")
-    print("|---|---|---|---|---|---|")
-    for m, r in rows.items():
-        print(f"| {m} | {r['compile_s']:.1f} | {r['rollout_s']:.1f} | {r['update_s']:.1f} | {r['rest_s']:.1f} | "
-              f"{r['wall_s']:.1f} |")
+    print(table(["method", "compile s", "rollout s", "update s", "rest s", "wall s"],
+                [[m, *(f"{r[k]:.1f}" for k in ("compile_s", "rollout_s", "update_s", "rest_s", "wall_s"))]
+                 for m, r in rows.items()]))
     print(json.dumps({"split": rows}))
     return res
 

@@ -190,8 +190,9 @@ def test_the_budget_rule_of_a_convergence_curve():
 
 def test_more_adversaries_where_their_spread_exceeds_the_limit():
     """DESIGN §8: a policy whose adversaries' selection returns spread more than `spread_limit` gets `seeds` more,
-    up to `rounds` rounds, from the same compiled program; round 0 is the single-round attack itself, a policy's
-    extra adversaries count only for it, and the strongest is picked among the adversaries that count."""
+    up to `rounds` rounds; round 0 is the single-round attack itself, a later round trains against the policies that
+    call for it only (the same program when all do), a policy's extra adversaries are the same whichever others get
+    theirs, and the strongest is picked among the adversaries that count."""
     env, policies, one, score, select = _tiny_attack()
     roots = jax.random.split(jax.random.PRNGKey(3), 2)
     base = attack.learned_attack(env, policies, 0.5, one, roots, score, select)
@@ -217,6 +218,10 @@ def test_more_adversaries_where_their_spread_exceeds_the_limit():
     assert more.any() and not more.all()
     np.testing.assert_array_equal(np.asarray(split.valid)[:, 3:], np.repeat(more[:, None], 3, axis=1))
     assert [len(a) for a in split.per_adversary()] == [6 if m else 3 for m in more]
+    # round 1 trained against the policy that called for it only: its adversaries are the ones it gets when both
+    # policies get theirs (its own streams), and the other policy's round-1 entries hold nothing
+    np.testing.assert_allclose(np.asarray(split.returns)[more, 3:], np.asarray(always.returns)[more, 3:6], atol=1e-6)
+    assert np.isnan(np.asarray(split.returns)[~more, 3:]).all()
     sel = np.where(np.asarray(split.valid), np.asarray(split.selection), np.inf)
     np.testing.assert_array_equal(np.asarray(split.strongest), np.argmin(sel, axis=1))
 

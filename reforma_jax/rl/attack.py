@@ -19,7 +19,7 @@ from reforma_jax import prng, tasks
 from reforma_jax.rl import herd, networks, ppo, rollout
 from reforma_jax.rl.networks import ACParams
 from reforma_jax.sim.params import PRIV_DIM
-from reforma_jax.treeutil import stack
+from reforma_jax.treeutil import index, stack
 
 
 @flax.struct.dataclass
@@ -84,7 +84,7 @@ class AttackBudget:
 
     `rounds`: DESIGN §8's "more where the spread exceeds 0.01": after a round, each policy whose adversaries' returns
     on the selection episodes spread (std) more than `spread_limit` gets `seeds` more fresh adversaries, up to
-    `rounds` rounds (the same compiled program every round). `per_alpha`: ((α, iterations), ...) where the
+    `rounds` rounds (trained against those policies only). `per_alpha`: ((α, iterations), ...) where the
     convergence study set a budget of its own for an α (`at`)."""
 
     seeds: int = 3
@@ -215,33 +215,51 @@ def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: A
                    score_keys: jax.Array, select_keys: jax.Array | None = None) -> AttackResult:
     """Train `budget.seeds` fresh adversaries against each of the stacked frozen `policies` [S] at α and score them
     (`make_learned_attack`); then, up to `budget.rounds` rounds in all, `seeds` more for each policy whose
-    adversaries' selection returns still spread more than `budget.spread_limit`. `keys` [S] root each policy's
-    adversaries (their init and training streams, one pair per round), so a policy's result does not depend on which
-    others are attacked with it. The one learned attack: evaluation, the latent figures, the calibration and the
-    videos use it. `budget.per_alpha` applies (`AttackBudget.at`)."""
+    adversaries' selection returns still spread more than `budget.spread_limit`: a later round trains against those
+    policies only. `keys` [S] root each policy's adversaries (their init and training streams, one pair per round),
+    so a policy's result does not depend on which others are attacked with it. The one learned attack: evaluation,
+    the latent figures, the calibration and the videos use it. `budget.per_alpha` applies (`AttackBudget.at`)."""
     budget = budget.at(alpha)
     program = make_learned_attack(env, budget, int(score_keys.shape[0]),
                                   0 if select_keys is None else int(select_keys.shape[0]))
     sel = score_keys if select_keys is None else select_keys
 
-    def one_round(r: int) -> AttackResult:
+    def one_round(r: int, which: np.ndarray | None = None) -> AttackResult:
+        """Round r against the policies `which` (None: all)."""
         tag = "attack" if r == 0 else f"attack/round{r}"  # round 0 keeps the single-round streams
-        fresh = stack([fresh_adversaries(prng.stream(k, f"{tag}/init"), budget.seeds, budget.ppo) for k in keys])
-        ks = jax.vmap(lambda k: jax.random.split(prng.stream(k, f"{tag}/train"), budget.seeds))(keys)
-        return program(policies, fresh, ks, score_keys, sel, jnp.float32(alpha))
+        sub_keys = keys if which is None else keys[which]
+        sub = policies if which is None else index(policies, which)
+        fresh = stack([fresh_adversaries(prng.stream(k, f"{tag}/init"), budget.seeds, budget.ppo) for k in sub_keys])
+        ks = jax.vmap(lambda k: jax.random.split(prng.stream(k, f"{tag}/train"), budget.seeds))(sub_keys)
+        return program(sub, fresh, ks, score_keys, sel, jnp.float32(alpha))
 
     res = one_round(0)
     for r in range(1, budget.rounds):
         more = _spread(np.asarray(res.selection), np.asarray(res.valid)) > budget.spread_limit
         if not more.any():
             break
-        res = merge_rounds(res, one_round(r), more)
+        which = np.flatnonzero(more)
+        res = merge_rounds(res, one_round(r, None if more.all() else which), more)
     return res
 
 
 def merge_rounds(res: AttackResult, new: AttackResult, more: np.ndarray) -> AttackResult:
-    """`res` [S, n] and another round `new` [S, n'] → [S, n + n'], where `new`'s adversaries count only for the
-    policies in `more` [S] (bool); the strongest is re-picked among each policy's valid adversaries."""
+    """`res` [S, n] and another round `new` → [S, n + n'], where `new`'s adversaries count only for the policies in
+    `more` [S] (bool); the strongest is re-picked among each policy's valid adversaries. `new` is [S, n'], or
+    [sum(more), n'] when the round trained against those policies only: the others' entries are then NaN returns and
+    zero parameters, never valid."""
+    more = np.asarray(more, bool)
+    if new.returns.shape[0] != more.shape[0]:  # a round against the policies in `more` only: place it in [S, n']
+        which = np.flatnonzero(more)
+        if new.returns.shape[0] != which.size:
+            raise ValueError(f"merge_rounds: a round of {new.returns.shape[0]} policies for {which.size} in `more`")
+
+        def place(x: jax.Array, fill: float) -> jax.Array:
+            return jnp.full((more.shape[0],) + x.shape[1:], fill, x.dtype).at[which].set(x)
+
+        new = AttackResult(adversaries=jax.tree.map(lambda x: place(x, 0.0), new.adversaries),
+                           returns=place(new.returns, jnp.nan), selection=place(new.selection, jnp.nan),
+                           strongest=place(new.strongest, 0), valid=place(new.valid, False))
     valid = jnp.concatenate([res.valid, jnp.broadcast_to(jnp.asarray(more)[:, None], new.valid.shape)], axis=1)
     selection = jnp.concatenate([res.selection, new.selection], axis=1)
     return AttackResult(

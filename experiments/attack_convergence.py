@@ -12,7 +12,8 @@ every later point of the curve. It is one budget for every policy and method, pe
 
 Writes `attack_convergence.{json,png}` to --out (every curve, each policy seed × adversary seed, and the budget
 per α) and prints the budget per α. Every α of a run trains in one program. The JSON is written after each run, and
-the same command continues a stopped study: runs already in --out's JSON (same settings) are kept, not redone.
+the same command continues a stopped study: runs already in --out's JSON (same settings) are kept, not redone, and
+each run records the command, date and devices that made it.
 """
 
 from __future__ import annotations
@@ -165,19 +166,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         res["runs"] = kept["runs"]
         res["summary"] = summarize(res, args.tolerance)
     for d in args.runs:
-        if any(r["run_dir"] == str(d) for r in res["runs"].values()):
+        if any(Path(r["run_dir"]).resolve() == Path(d).resolve() for r in res["runs"].values()):
             print(f"{d}: already in {prev}", flush=True)
             continue
         try:
             cfg, policies = evaluate.load_run(d)
         except Exception as e:  # a run dir that is not finished or not a run: a clear line, not a traceback
             ap.error(f"{d}: {e}")
+        label = f"{cfg.task}/{cfg.method}/{cfg.controller}"
+        if label in res["runs"]:
+            ap.error(f"{d}: {prev} already holds {label} from another run ({res['runs'][label]['run_dir']}); "
+                     f"give another --out")
         n = min(args.policy_seeds, evaluate.seed_count(policies))
         policies = index(policies, np.arange(n))
         env = evaluate.evaluation_env(cfg.task_config(), policies.history_len)
-        label = f"{cfg.task}/{cfg.method}/{cfg.controller}"
         print(f"{label} ({d}): {n} policy seed(s)", flush=True)
-        res["runs"][label] = {"run_dir": str(d), "policy_seeds": n,
+        res["runs"][label] = {"run_dir": str(Path(d).resolve()), "policy_seeds": n, "command": res["command"],
+                              "date": res["date"], "devices": res["versions"].get("devices"),
                               "curves": curves(env, policies, alphas, k, args.seed)}
         res["summary"] = summarize(res, args.tolerance)
         write_json(out / "attack_convergence.json", res)  # after every run: a stopped study keeps what it made

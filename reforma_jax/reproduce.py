@@ -448,7 +448,9 @@ def _fig4_key(ctx: Context, d: Path) -> dict[str, Any]:
 
     p = ctx.preset
     return {"kind": "fig4", "policy": fingerprint(load_policy(RunDir(d).policy(0))[0]), "levels": p.fig4_levels,
-            "every": p.fig4_every, "episodes": p.fig4_episodes, "budget": p.budget.as_dict(), "seed": p.eval_seed}
+            "every": p.fig4_every, "episodes": p.fig4_episodes,
+            "budget": p.budget.at(ALPHA_TRAIN).as_dict(),  # its α's only: another α's budget changes nothing here
+            "seed": p.eval_seed}
 
 
 def _fig4_data(ctx: Context, d: Path, compute: bool) -> dict[str, Any] | None:
@@ -609,8 +611,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default=None, help=f"stages or artifacts, e.g. table2,fig3 ({', '.join(ONLY)})")
     ap.add_argument("--dry-run", action="store_true", help="print the plan with estimated device time; run nothing")
     ap.add_argument("--estimate-for", choices=("gpu", "cpu"), default=None,
-                    help="whose measured rates the estimates use (default: this machine's backend), e.g. a GPU "
-                         "run's --dry-run on a laptop")
+                    help="the device the plan is for: its measured rates and, with --preset auto, its preset "
+                         "(default: this machine's backend), e.g. a GPU run's --dry-run on a laptop")
     ap.add_argument("--time-limit", type=float, default=None, metavar="S",
                     help="stop cleanly after S seconds (a job's limit); the same command continues")
     ap.add_argument("--no-cache", action="store_true", help="no persistent XLA compilation cache")
@@ -620,7 +622,8 @@ def main(argv: list[str] | None = None) -> int:
         import jax
 
         backend = jax.default_backend()
-        name = ("tiny" if backend == "cpu" else "gpu") if args.preset == "auto" else args.preset
+        device = args.estimate_for or backend  # the device the plan is for
+        name = ("tiny" if device == "cpu" else "gpu") if args.preset == "auto" else args.preset
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; valid: auto, {', '.join(PRESETS)}")
         preset = PRESETS[name]

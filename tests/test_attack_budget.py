@@ -1,6 +1,7 @@
 """The evaluation's attack budget is the one the committed convergence study gives by DESIGN §8's rule."""
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,10 @@ from reforma_jax import evaluate
 from reforma_jax.rl import attack
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+import attack_convergence  # noqa: E402
+
+sys.path.pop(0)
 
 
 def test_the_default_budget_follows_the_committed_convergence_curves():
@@ -18,12 +23,15 @@ def test_the_default_budget_follows_the_committed_convergence_curves():
     for path in attack.CONVERGED_BUDGET_CURVES:
         res = json.loads((ROOT / path).read_text())
         s = res["settings"]
+        assert s["tolerance"] == 0.005  # DESIGN §8's rule
+        # the summary is the study's own reduction of its per-run curves (not an edited number)
+        assert attack_convergence.summarize(res, s["tolerance"]) == res["summary"]
         per_iter = s["envs"] * s["unroll"]
         assert (b.envs, b.unroll, b.minibatches, b.seeds) == (s["envs"], s["unroll"], s["minibatches"], s["adv_seeds"])
         for alpha in s["alphas"]:
             curve = res["summary"][f"{alpha:g}"]
             got = attack.budget_from_curve(curve["env_steps"], np.asarray(curve["strongest_mean"]), s["tolerance"])
-            assert got == curve["budget_env_steps"]  # the summary is the rule applied to the curves
+            assert got == curve["budget_env_steps"]
             if got is not None:  # converged within the curve: the budget is the rule's
                 assert b.at(alpha).iterations * per_iter == got
             else:  # not converged: the longest attack measured

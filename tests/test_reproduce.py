@@ -104,16 +104,20 @@ def test_bad_input_names_itself(tmp_path, capsys, argv, message):
         reproduce.main(["--out", str(tmp_path), *argv])
     assert e.value.code == 2 and message in capsys.readouterr().err
 
+
 def test_a_dry_run_plans_for_another_device(tmp_path, capsys):
-    """`--estimate-for gpu` on a CPU: the GPU preset's plan with the GPU's measured rates, far below the CPU's."""
-    def total(device):
-        argv = ["--out", str(tmp_path), "--dry-run", "--preset", "gpu", "--only", "table2", "--controllers", "parity"]
-        assert reproduce.main([*argv, "--estimate-for", device]) == 0
-        return float(re.search(r"\| all \| \d+ \| \| (\d+) \(", capsys.readouterr().out).group(1))
-    gpu, cpu = total("gpu"), total("cpu")
+    """`--estimate-for gpu` on a CPU: the GPU preset (what --preset auto picks on a GPU) with the GPU's measured
+    rates, far below the CPU's estimate of the same plan."""
+    def total(*extra):
+        argv = ["--out", str(tmp_path), "--dry-run", "--only", "table2", "--controllers", "parity", *extra]
+        assert reproduce.main(argv) == 0
+        out = capsys.readouterr().out
+        return out, float(re.search(r"\| all \| \d+ \| \| (\d+) \(", out).group(1))
+    out, gpu = total("--estimate-for", "gpu")
+    assert out.startswith("plan: preset gpu")
+    _, cpu = total("--estimate-for", "cpu", "--preset", "gpu")
     assert 0 < gpu < cpu / 10
     assert not (tmp_path / "runs").exists()
-
 
 
 def test_a_time_limit_stops_cleanly_and_the_same_command_continues(tmp_path, capsys):

@@ -527,6 +527,13 @@ def _timings_path(ctx: Context) -> Path:
     return ctx.out / "timings.json"
 
 
+def _left(times: dict[str, float], stage: str, u: Unit) -> float:
+    """A pending unit's expected seconds: its measured time where DIR/timings.json has one, else its estimate less
+    what a stopped part-way run of it already spent (`<key>:partial`)."""
+    key = f"{stage}/{u.name}"
+    return times[key] if key in times else max(u.estimate - times.get(key + ":partial", 0.0), 0.0)
+
+
 def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str, Any]:
     """Run every unit that is not done, stage by stage, with a progress bar per stage (its total is the stage's
     estimated seconds, so its rate and ETA read in estimated device seconds)."""
@@ -537,7 +544,7 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
     for stage in dict.fromkeys(u.stage for u in units):
         todo = [u for u in units if u.stage == stage]
         pending = [u for u in todo if not u.done()]
-        est = {u.name: times.get(f"{stage}/{u.name}", u.estimate) for u in pending}
+        est = {u.name: _left(times, stage, u) for u in pending}
         bar = tqdm(total=max(sum(est.values()), 1e-9), disable=not progress, desc=f"{stage} ({len(pending)}/"
                    f"{len(todo)} to do)", unit="s", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} est. s "
                    "[{elapsed}<{remaining}]")
@@ -573,7 +580,7 @@ def dry_run(ctx: Context, units: list[Unit]) -> str:
         todo = [u for u in units if u.stage == stage]
         pending = [u for u in todo if not u.done()]
         measured = [u for u in pending if f"{stage}/{u.name}" in times]
-        est = sum(times.get(f"{stage}/{u.name}", u.estimate) for u in pending)
+        est = sum(_left(times, stage, u) for u in pending)
         total += est
         lines.append(f"| {stage} | {len(todo)} | {len(pending)} | {est:.0f} | {len(measured)} |")
     lines.append(f"| all | {len(units)} | | {total:.0f} ({total / 60:.1f} min) | |")

@@ -10,6 +10,7 @@ in two ways, both for the suite's time on 2 cores, where compiling is most of th
   row, which is Table II's ROLAH run.
 """
 
+import dataclasses
 import json
 import os
 import re
@@ -131,7 +132,8 @@ def test_a_time_limit_stops_cleanly_and_the_same_command_continues(tmp_path, cap
 
 def test_a_unit_stopped_part_way_counts_its_time_when_it_finishes(tmp_path):
     """`execute`: a unit stopped part-way (an evaluation stops between its conditions at the deadline) records its
-    time so far; when the same command finishes it, its time is the sum of both runs, and the report counts it."""
+    time so far, which the dry run takes off its estimate; when the same command finishes it, its time is the sum of
+    both runs, and the report counts it."""
     ctx = reproduce.Context(out=tmp_path, preset=reproduce.PRESETS["tiny"], controllers=("parity",),
                             tasks=("hover",), store=reproduce.Store(tmp_path / "store"), methods=("ppo",),
                             backend="cpu")
@@ -149,6 +151,11 @@ def test_a_unit_stopped_part_way_counts_its_time_when_it_finishes(tmp_path):
         reproduce.execute(ctx, [unit], progress=False)
     first = json.loads((tmp_path / "timings.json").read_text())
     assert set(first) == {"evaluate/u:partial"} and first["evaluate/u:partial"] >= 0.2
+    spent = json.dumps({"evaluate/u:partial": 40.0})  # the same record, with a time the plan's rounding shows
+    (tmp_path / "timings.json").write_text(spent)
+    plan = reproduce.dry_run(ctx, [dataclasses.replace(unit, estimate=100.0)])
+    assert "| evaluate | 1 | 1 | 60 | 0 |" in plan  # what is left of the estimate
+    (tmp_path / "timings.json").write_text(json.dumps(first))
     res = reproduce.execute(ctx, [unit], progress=False)
     times = json.loads((tmp_path / "timings.json").read_text())
     assert res["computed"] == ["evaluate/u"] and set(times) == {"evaluate/u"}

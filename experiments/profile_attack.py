@@ -9,6 +9,7 @@ a REFORMA run's policies read their history through ρ at every step).
 
     PYTHONUNBUFFERED=1 python experiments/profile_attack.py [--policies 10] [--adversaries 3] [--iterations 40]
     python experiments/profile_attack.py --policies 1 --adversaries 2 --envs 64 --iterations 2      # CPU smoke run
+    python experiments/profile_attack.py --rho 300 [--rho-window]     # ρ carried step by step, or over the window
 
 Prints one JSON line and a markdown table; writes `profile_attack.json` under --out.
 """
@@ -29,9 +30,10 @@ import numpy as np
 from profile_train import epoch_split, table  # experiments/ is on sys.path when a script in it runs
 
 from reforma_jax import evaluate, tasks
+from reforma_jax import policy as policy_module
 from reforma_jax.config import ALPHA_TRAIN
 from reforma_jax.policy import Policy
-from reforma_jax.rl import attack, networks
+from reforma_jax.rl import attack, networks, rma
 from reforma_jax.runlog import versions, write_json
 from reforma_jax.treeutil import index, stack
 
@@ -54,6 +56,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--task", default="hover")
     ap.add_argument("--controller", default="parity")
     ap.add_argument("--run", default=None, help="attack this trained run's policies (default: untrained PPO ones)")
+    ap.add_argument("--rho", type=int, default=0, metavar="H",
+                    help="untrained REFORMA policies whose ρ reads H history steps (default: memoryless ones)")
+    ap.add_argument("--rho-window", action="store_true",
+                    help="run ρ over the whole window at every rollout step instead of carrying its blocks "
+                         "(`policy.carried_act`): the two side by side")
     ap.add_argument("--policies", type=int, default=10, help="policy seeds S")
     ap.add_argument("--adversaries", type=int, default=3, help="fresh adversaries n per policy")
     ap.add_argument("--envs", type=int, default=2048)
@@ -68,9 +75,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         policies = index(trained, np.arange(args.policies) % evaluate.seed_count(trained))
         env = evaluate.evaluation_env(cfg.task_config(), policies.history_len)
     else:
-        env = tasks.make(args.task, controller=args.controller, alpha_range=(0.0, 0.0), alpha_norm=1.0)
-        policies = stack([Policy(networks.init_params(jax.random.PRNGKey(i), tasks.OBS_DIM, 0, tasks.ACT_DIM,
-                                                      base.network)) for i in range(args.policies)])
+        env = tasks.make(args.task, controller=args.controller, alpha_range=(0.0, 0.0), alpha_norm=1.0,
+                         history_len=args.rho)
+        net = dataclasses.replace(base.network, latent_dim=8) if args.rho else base.network
+        policies = stack([Policy(networks.init_params(jax.random.PRNGKey(i), tasks.OBS_DIM, 0, tasks.ACT_DIM, net),
+                                 rma.init_adapt(jax.random.PRNGKey(1000 + i), args.rho, 8, "reforma", 1e-3).rho
+                                 if args.rho else None, "reforma" if args.rho else "", args.rho)
+                          for i in range(args.policies)])
+    if args.rho_window:  # the attack's rollout then acts as `act_fn` does: ρ over the whole window every step
+        policy_module.carried_act = policy_module.act_fn
     S, n = args.policies, args.adversaries
     alpha = jnp.float32(ALPHA_TRAIN)
     row: dict[str, Any] = {}

@@ -23,6 +23,7 @@ from flax import serialization, struct
 from reforma_jax import checkpoint
 from reforma_jax.rl import networks, rma, rollout
 from reforma_jax.rl.networks import ACParams, NetworkConfig, Params
+from reforma_jax.tasks import history
 
 FORMAT = "reforma_jax.policy/1"  # the export format's name and version
 
@@ -55,6 +56,33 @@ def act_fn(policy: Policy) -> rollout.Act:
     """Batched env state → action, reading only obs and the history window: what `rollout.episode_returns`,
     the training-time scoring and the attack take."""
     return lambda s: act(policy, s.obs, rollout.obs_window(s))
+
+
+def carried_act(policy: Policy) -> rollout.Act | rollout.CarryAct:
+    """The policy for a long rollout with it frozen (the learned attack's training): a memoryless policy is `act_fn`;
+    one with ρ carries ρ's blocks from step to step (`rma.rho_step`: the same ẑ as `act` on the window, to float
+    rounding, for about 40× fewer multiply-adds at H = 300). Scoring and deployment use `act_fn`."""
+    if policy.rho is None:
+        return act_fn(policy)
+
+    def check(s: Any) -> None:
+        if s.history.shape[-2] != policy.history_len:
+            raise ValueError(f"this {policy.variant} policy reads a history of {policy.history_len} steps, got "
+                             f"{s.history.shape[-2]}: evaluate it in an env with task history_len = "
+                             f"{policy.history_len}")
+
+    def init(s: Any) -> rma.RhoCache:
+        check(s)
+        return jax.vmap(lambda h, t: rma.rho_cache(policy.params, policy.rho, history.window(h, t), t,
+                                                   policy.variant))(s.history, s.t)
+
+    def step(cache: rma.RhoCache, s: Any) -> tuple[jax.Array, rma.RhoCache]:
+        check(s)
+        z_hat, cache = jax.vmap(lambda c, h, t: rma.rho_step(policy.params, policy.rho, c, h, t, policy.variant))(
+            cache, s.history, s.t)
+        return networks.deterministic_action(policy.params, s.obs, z_hat), cache
+
+    return rollout.CarryAct(init, step)
 
 
 def _arrays(policy: Policy) -> dict[str, Any]:

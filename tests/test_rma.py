@@ -10,7 +10,7 @@ import pytest
 
 from reforma_jax import checkpoint, latent, runlog, tasks, train
 from reforma_jax.config import build_config
-from reforma_jax.policy import Policy, act, act_fn, load_policy
+from reforma_jax.policy import Policy, act, act_fn, carried_act, load_policy
 from reforma_jax.rl import networks, ppo, rma, rollout
 from reforma_jax.rundir import RunDir
 from reforma_jax.sim.params import PRIV_DIM
@@ -265,3 +265,55 @@ def test_phase1_from_names_what_does_not_match(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="has not finished phase 1"):
         train.run(cfg, tmp_path / "c", progress=False, phase1_from=twin("rf", _rf()))
     assert not (tmp_path / "a").exists() and not (tmp_path / "c" / "checkpoints_phase2").exists()
+
+
+@pytest.mark.parametrize("H, variant", [(40, "reforma"), (43, "reforma-n")])
+def test_carried_rho_equals_rho_on_the_window(H, variant):
+    """`rma.rho_step` (ρ frozen, one new block per layer per step) gives ρ's ẑ of the window at every step of
+    episodes of 57, 3 and 130 steps written into the env's ring buffer, and so does a cache built mid-episode from
+    the window alone (`rma.rho_cache`, what a rollout starts from). H = 43: ρ's last position ends before the newest
+    row, as (H − 8) is no multiple of 4."""
+    prot = _prot()
+    rho = rma.init_adapt(jax.random.PRNGKey(11), H, 8, variant, 1e-3).rho
+    full = jax.jit(lambda hist, t: rma.adapted_latent(prot, rho, history.window(hist, t), variant))
+    step = jax.jit(lambda c, hist, t: rma.rho_step(prot, rho, c, hist, t, variant))
+    start = jax.jit(lambda hist, t: rma.rho_cache(prot, rho, history.window(hist, t), t, variant))
+    hist = jnp.zeros((H, history.HIST_DIM))
+    cache = rma.RhoCache(tuple(jnp.full((H, 32), 7.0) for _ in rma.CONVS))  # stale: the first t = 0 resets it
+    late = None
+    rows = jax.random.normal(jax.random.PRNGKey(12), (190, history.HIST_DIM)) + 3.0  # never an all-zero row
+    ts = [t for n in (57, 3, 130) for t in range(n)]
+    for i, t in enumerate(ts):
+        t = jnp.int32(t)
+        hist = history.write(hist, t, rows[i])
+        z_full = np.asarray(full(hist, t))
+        z, cache = step(cache, hist, t)
+        np.testing.assert_allclose(np.asarray(z), z_full, atol=2e-5, err_msg=f"step {i}, t = {int(t)}")
+        if int(t) == 100:
+            late = start(hist, t)
+        if late is not None:
+            z_late, late = step(late, hist, t)
+            np.testing.assert_allclose(np.asarray(z_late), z_full, atol=2e-5, err_msg=f"from the window, t = {int(t)}")
+    assert late is not None
+
+
+def test_an_attack_rollout_carries_rho_and_flies_as_the_window_policy():
+    """`policy.carried_act` in `rollout.collect` (the learned attack's rollout): started mid-episode (t > H) from the
+    states alone, it flies 12 steps as `act_fn` does (ρ on the whole window every step), to float rounding."""
+    prot = _prot()
+    rho = rma.init_adapt(jax.random.PRNGKey(8), 40, 8, "reforma", 1e-3).rho
+    policy = Policy(prot.replace(encoder=None, critic=None), rho, "reforma", 40)
+    env = tasks.make("hover", history_len=40)
+
+    def program(frozen_act):
+        return jax.jit(lambda s, k: rollout.collect(env, None, s, k, 12, frozen_act=frozen_act)[0])
+
+    window, carried = program(act_fn(policy)), program(carried_act(policy))
+    s = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(9), 4))
+    for i in range(5):
+        s = window(s, jax.random.PRNGKey(i))
+    assert int(jnp.max(s.t)) > 40  # mid-episode, past a whole window
+    a, b = window(s, jax.random.PRNGKey(7)), carried(s, jax.random.PRNGKey(7))
+    np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t))
+    np.testing.assert_allclose(np.asarray(b.obs), np.asarray(a.obs), atol=1e-4)
+    assert not np.allclose(np.asarray(a.obs), np.asarray(s.obs), atol=1e-3)  # the 12 steps moved the drones

@@ -51,7 +51,7 @@ def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, 
             adv1 = jax.tree.map(lambda x: x[None], c.adversary.params)  # one adversary group = all envs
             # α overrides each episode's own draw, so the attack's strength is exactly `alpha`
             s, _, tr_adv, stats = rollout.collect(env, None, c.env_state, k_roll, unroll, adv1,
-                                                  frozen_act=pol.act_fn(policy), alpha=alpha)
+                                                  frozen_act=pol.carried_act(policy), alpha=alpha)
             adversary, _ = ppo.update(c.adversary, jax.tree.map(lambda x: x[0], tr_adv), k_upd, cfg)
             n = jnp.maximum(jnp.sum(stats["done"]), 1)
             ret = jnp.sum(stats["return"] * stats["done"]) / n

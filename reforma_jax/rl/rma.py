@@ -136,6 +136,93 @@ def adapted_latent(prot: ACParams, rho: Params, w: jax.Array, variant: str) -> j
     return AdaptationModule(prot.cfg.latent_dim).apply(rho, rho_input(prot, w, variant))
 
 
+# --- ρ frozen, carried step by step (attack rollouts) ---------------------------------------------------------
+# Each layer of ρ is a set of causal blocks of the history: conv0's output at window position p is the block of rows
+# [a, a + 8) with a = t − H + 1 + 4p, and each later layer (stride 1) joins blocks 4 rows apart. With ρ frozen, a block
+# never changes once its last row exists. A rollout can keep every block of the episode so far (one ring of H blocks
+# per layer, the block that starts at row a at index a mod H) and compute one new block per layer per step: for
+# H = 300, about 36k multiply-adds per env step instead of ρ's 1.55M, with the same maths (`rho_step` equals
+# `adapted_latent` on the window, to float rounding; tests/test_rma.py).
+
+
+@struct.dataclass
+class RhoCache:
+    """Per env: for each of ρ's convolutions, its blocks [H, channels] of the episode so far (the block that starts at
+    history row a is at index a mod H; rows before the episode start are padding, as in `tasks.history.window`)."""
+
+    rings: tuple[jax.Array, ...]
+
+
+def _lags() -> tuple[int, ...]:
+    """Per convolution, how many rows before its last row a block starts (7, 23 and 39 for `CONVS`)."""
+    k0, s0 = CONVS[0]
+    lags = [k0 - 1]
+    for k, s in CONVS[1:]:
+        if s != 1:
+            raise NotImplementedError("a carried ρ needs stride 1 after the first convolution")
+        lags.append(lags[-1] + (k - 1) * s0)
+    return tuple(lags)
+
+
+def _dense(p: Params, x: jax.Array) -> jax.Array:
+    return x @ p["kernel"] + p["bias"]
+
+
+def _embedded(prot: ACParams, rho: Params, rows: jax.Array, variant: str) -> jax.Array:
+    """Raw history rows [..., 24] (all-zero rows: padding) → ρ's per-row embedding [..., embed]."""
+    return jnp.tanh(_dense(rho["params"]["embed"], rho_input(prot, rows, variant)))
+
+
+def _padding_blocks(prot: ACParams, rho: Params, variant: str) -> list[jax.Array]:
+    """Per convolution, the block [channels] whose rows are all padding (what every block before an episode is)."""
+    x = _embedded(prot, rho, jnp.zeros((1, HIST_DIM), jnp.float32), variant)[0]
+    out = []
+    for i, (k, _) in enumerate(CONVS):
+        x = jnp.tanh(_dense(rho["params"][f"conv{i}"]["kernel"], jnp.tile(x, k)))
+        out.append(x)
+    return out
+
+
+def rho_cache(prot: ACParams, rho: Params, w: jax.Array, t: jax.Array, variant: str) -> RhoCache:
+    """Every block of the episode so far from the window [H, 24] at episode step t (`tasks.history.window`): what a
+    rollout starting mid-episode carries from. Each convolution runs over every start (stride 1, dilation 4 after the
+    first), not only the window's positions, as a sum over its taps (no [n, k · C] patches: at 61k envs those would be
+    18 GB for the first convolution)."""
+    H, s0 = w.shape[-2], CONVS[0][1]
+    x, dilation, rings = _embedded(prot, rho, w, variant), 1, []  # row i of x: history row t − H + 1 + i
+    for i, (k, _) in enumerate(CONVS):
+        n, d = x.shape[0] - (k - 1) * dilation, rho["params"][f"conv{i}"]["kernel"]
+        taps = d["kernel"].reshape(k, x.shape[-1], -1)  # the kernel per tap: patches @ kernel without the patches
+        x = jnp.tanh(sum(x[j * dilation:j * dilation + n] @ taps[j] for j in range(k)) + d["bias"])  # [n, C]
+        rings.append(jnp.zeros((H, x.shape[-1]), x.dtype).at[(t - H + 1 + jnp.arange(n)) % H].set(x))
+        dilation = s0
+    return RhoCache(tuple(rings))
+
+
+def rho_step(prot: ACParams, rho: Params, cache: RhoCache, history: jax.Array, t: jax.Array,
+             variant: str) -> tuple[jax.Array, RhoCache]:
+    """ẑ_t [latent] and the cache with the blocks that end at row t, from the env's ring buffer `history` [H, 24] at
+    episode step t. Equals `adapted_latent` on the window. A block whose last row is before the episode start is
+    padding: it is read as the padding block, so a new episode (t = 0) needs no reset of the cache, and a step
+    touches one block per layer and the few it reads, never a whole ring."""
+    H, (k0, s0), lags = history.shape[-2], CONVS[0], _lags()
+    pads, rings = _padding_blocks(prot, rho, variant), list(cache.rings)
+
+    def read(i: int, starts: jax.Array) -> jax.Array:  # layer i's blocks that start at these rows [len, C]
+        return jnp.where((starts + lags[i] < 0)[:, None], pads[i], rings[i][starts % H])
+
+    rows = t - (k0 - 1) + jnp.arange(k0)
+    x = _embedded(prot, rho, jnp.where((rows >= 0)[:, None], history[rows % H], 0.0), variant)  # [k0, embed]
+    for i, (k, _) in enumerate(CONVS):
+        a = t - lags[i]  # the new block's first row
+        if i:
+            x = read(i - 1, a + s0 * jnp.arange(k))  # [k, C]: the previous layer's blocks it joins
+        rings[i] = rings[i].at[a % H].set(jnp.tanh(_dense(rho["params"][f"conv{i}"]["kernel"], x.reshape(-1))))
+    n = (H - k0) // s0 + 1 - sum(k - 1 for k, _ in CONVS[1:])  # ρ's output positions
+    flat = read(len(CONVS) - 1, t - H + 1 + s0 * jnp.arange(n)).reshape(-1)
+    return jnp.tanh(_dense(rho["params"]["out"], flat)), RhoCache(tuple(rings))
+
+
 @struct.dataclass
 class AdaptState:
     """ρ's parameters and Adam state (phase 2's learner)."""

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -43,6 +45,16 @@ def _adv_value(adv: ACParams, obs: jax.Array, priv: jax.Array) -> jax.Array:
 Act = Callable[[EnvState], jax.Array]
 
 
+@dataclasses.dataclass(frozen=True)
+class CarryAct:
+    """A frozen deterministic protagonist that carries per-env state of its own from step to step (a cache of its
+    layers, `policy.carried_act`): init(states [B]) → carry, built from what the states hold (a rollout may start
+    mid-episode); step(carry, states [B]) → (actions [B, 4], carry). `collect` threads the carry through its scan."""
+
+    init: Callable[[EnvState], Any]
+    step: Callable[[Any, EnvState], tuple[jax.Array, Any]]
+
+
 def obs_window(s: EnvState) -> jax.Array | None:
     """The batch's history windows [B, H, 24] (tasks/history.py), None when the env keeps no history."""
     return jax.vmap(history.window)(s.history, s.t) if s.history.shape[-2] else None
@@ -64,16 +76,17 @@ def training_act(params: ACParams) -> Act:
 
 
 def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array, unroll: int,
-            adv: ACParams | None = None, *, frozen_act: Act | None = None,
+            adv: ACParams | None = None, *, frozen_act: Act | CarryAct | None = None,
             alpha: jax.Array | None = None
             ) -> tuple[EnvState, Transition | None, Transition | None, dict[str, jax.Array]]:
     """`unroll` steps of the batched envs `states` [B] under the stochastic protagonist policy `params`.
 
     adv: optional stacked adversaries [k] (B divisible by k); adversary j attacks envs j, j + k, j + 2k, … (`group`)
     through NR-MDP mixing with each episode's α (paper eq. 2). Adversaries see s_t only and get −r (zero-sum).
-    frozen_act: instead of `params`, a frozen deterministic protagonist as deployed (a policy under attack);
-    it yields no protagonist transitions. alpha: override every episode's α (default: the α drawn at reset); a [T]
-    array is a per-episode-step schedule (`tasks.alpha_at`, `Env.step`).
+    frozen_act: instead of `params`, a frozen deterministic protagonist as deployed (a policy under attack; a
+    `CarryAct` carries its own state through the rollout); it yields no protagonist transitions. alpha: override
+    every episode's α (default: the α drawn at reset); a [T] array is a per-episode-step schedule (`tasks.alpha_at`,
+    `Env.step`).
 
     Returns the new states, the protagonist's [T, B] `Transition` (next_value from the pre-reset observation,
     so time limits are bootstrapped; None with `frozen_act`), the adversaries' [k, T, B/k] `Transition` (None
@@ -81,9 +94,14 @@ def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array,
     """
     step = jax.vmap(lambda s, a, aa: env.step(s, a, aa, alpha), in_axes=(0, 0, None if adv is None else 0))
 
-    def body(s: EnvState, key: jax.Array):
+    carried = isinstance(frozen_act, CarryAct)
+
+    def body(carry, key: jax.Array):
+        s, c = carry if carried else (carry, None)
         k_p, k_a = jax.random.split(key)
-        if frozen_act is not None:
+        if carried:
+            (action, c), tr = frozen_act.step(c, s), None
+        elif frozen_act is not None:
             action, tr = frozen_act(s), None
         else:
             side_t = _side(params, s)
@@ -112,9 +130,11 @@ def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array,
                                 next_value=_adv_value(adv, s2.final_obs[:, :STATE_DIM], s2.final_priv),
                                 terminated=g(s2.terminated), done=g(s2.done))
         stats = {"done": s2.done, "terminated": s2.terminated, "return": s2.metrics["last_return"]}
-        return s2, (tr, tr_adv, stats)
+        return ((s2, c) if carried else s2), (tr, tr_adv, stats)
 
-    states, (transitions, tr_adv, stats) = jax.lax.scan(body, states, jax.random.split(key, unroll))
+    init = (states, frozen_act.init(states)) if carried else states
+    out, (transitions, tr_adv, stats) = jax.lax.scan(body, init, jax.random.split(key, unroll))
+    states = out[0] if carried else out
     if tr_adv is not None:  # [T, k, B/k] → [k, T, B/k]: one rollout per adversary for vmap(ppo.update)
         tr_adv = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), tr_adv)
     return states, transitions, tr_adv, stats

@@ -3,7 +3,8 @@
 Phase 1 (eq. 4): z_t = μ(e_t, s_t, s_{t−1}, a^p_{t−1}, ā_{t−1}) ∈ R^8, trained end to end with the protagonist
 π_θ(s_t, ā_{t−1}, z_t) by the shared PPO core (μ's parameters live in `ACParams.encoder`).
 Phase 2 (eq. 5–6): π and μ frozen; ρ maps the last H steps of (s, ā, a^p) to ẑ_t, trained by MSE to z_t.
-Deployment: π(s_t, ā_{t−1}, ρ(history)), which sees no privileged input.
+Deployment: π(s_t, ā_{t−1}, ρ(history)), which sees no privileged input. With ρ frozen, a long rollout (the
+learned attack's) carries ρ's blocks from step to step instead (`rho_step`): the same ẑ, far fewer operations.
 
 Data layout. μ's side input (`networks.Encoder.side`, `Transition.side`) is side_t = (s_{t−1} [16], a^p_{t−1} [4]):
 what μ needs besides obs_t = (s_t, ā_{t−1}) and e_t [7]. The env keeps a ring buffer of H entries

@@ -30,9 +30,8 @@ import numpy as np
 from profile_train import epoch_split, table  # experiments/ is on sys.path when a script in it runs
 
 from reforma_jax import evaluate, tasks
-from reforma_jax import policy as policy_module
 from reforma_jax.config import ALPHA_TRAIN
-from reforma_jax.policy import Policy
+from reforma_jax.policy import Policy, act_fn, carried_act
 from reforma_jax.rl import attack, networks, rma
 from reforma_jax.runlog import versions, write_json
 from reforma_jax.treeutil import index, stack
@@ -82,14 +81,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                  rma.init_adapt(jax.random.PRNGKey(1000 + i), args.rho, 8, "reforma", 1e-3).rho
                                  if args.rho else None, "reforma" if args.rho else "", args.rho)
                           for i in range(args.policies)])
-    if args.rho_window:  # the attack's rollout then acts as `act_fn` does: ρ over the whole window every step
-        policy_module.carried_act = policy_module.act_fn
     S, n = args.policies, args.adversaries
     alpha = jnp.float32(ALPHA_TRAIN)
     row: dict[str, Any] = {}
     for e in (base.num_epochs, base.num_epochs // 2):
         cfg = dataclasses.replace(base, num_epochs=e)
-        train_one = attack.make_attack(env, cfg, args.envs, args.unroll, args.iterations)
+        train_one = attack.make_attack(env, cfg, args.envs, args.unroll, args.iterations,
+                                       act=act_fn if args.rho_window else carried_act)
         fn = jax.jit(jax.vmap(jax.vmap(train_one, in_axes=(None, 0, 0, None)), in_axes=(0, 0, 0, None)))
         fresh = stack([attack.fresh_adversaries(jax.random.PRNGKey(100 + i), n, cfg) for i in range(S)])
         keys = jax.random.split(jax.random.PRNGKey(7), S * n).reshape(S, n, -1)

@@ -38,16 +38,21 @@ class Policy:
     history_len: int = struct.field(pytree_node=False, default=0)  # steps of history ρ reads (0: none)
 
 
+def _check_history(policy: Policy, steps: int | None) -> None:
+    """A clear error unless the history given (`steps`, None: none) is the one this policy's ρ reads."""
+    if steps != policy.history_len:
+        got = "none" if steps is None else f"{steps} steps"
+        raise ValueError(f"this {policy.variant} policy reads a history of {policy.history_len} steps, got {got}: "
+                         f"evaluate it in an env with task history_len = {policy.history_len}")
+
+
 def act(policy: Policy, obs: jax.Array, window: jax.Array | None = None) -> jax.Array:
     """Deterministic action [..., 4] from obs (s_t, ā_{t−1}) [..., 20] and, for REFORMA, the history window
     [..., H, 24] (`tasks.history.window`)."""
     obs = jnp.asarray(obs, jnp.float32)
     if policy.rho is None:
         return networks.deterministic_action(policy.params, obs)
-    if window is None or window.shape[-2] != policy.history_len:
-        got = "none" if window is None else f"{window.shape[-2]} steps"
-        raise ValueError(f"this {policy.variant} policy reads a history of {policy.history_len} steps, got {got}: "
-                         f"evaluate it in an env with task history_len = {policy.history_len}")
+    _check_history(policy, None if window is None else window.shape[-2])
     z_hat = rma.adapted_latent(policy.params, policy.rho, window, policy.variant)
     return networks.deterministic_action(policy.params, obs, z_hat)
 
@@ -65,19 +70,13 @@ def carried_act(policy: Policy) -> rollout.Act | rollout.CarryAct:
     if policy.rho is None:
         return act_fn(policy)
 
-    def check(s: Any) -> None:
-        if s.history.shape[-2] != policy.history_len:
-            raise ValueError(f"this {policy.variant} policy reads a history of {policy.history_len} steps, got "
-                             f"{s.history.shape[-2]}: evaluate it in an env with task history_len = "
-                             f"{policy.history_len}")
-
     def init(s: Any) -> rma.RhoCache:
-        check(s)
+        _check_history(policy, s.history.shape[-2])
         return jax.vmap(lambda h, t: rma.rho_cache(policy.params, policy.rho, history.window(h, t), t,
                                                    policy.variant))(s.history, s.t)
 
     def step(cache: rma.RhoCache, s: Any) -> tuple[jax.Array, rma.RhoCache]:
-        check(s)
+        _check_history(policy, s.history.shape[-2])
         z_hat, cache = jax.vmap(lambda c, h, t: rma.rho_step(policy.params, policy.rho, c, h, t, policy.variant))(
             cache, s.history, s.t)
         return networks.deterministic_action(policy.params, s.obs, z_hat), cache

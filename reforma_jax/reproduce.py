@@ -668,7 +668,7 @@ def main(argv: list[str] | None = None) -> int:
 
         enable()
     ctx = Context(out=out, preset=preset, controllers=controllers, tasks=only_tasks or TASKS,
-                  store=Store(out / "store"), methods=chosen, backend=args.estimate_for or backend,
+                  store=Store(out / "store"), methods=chosen, backend=device,
                   deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit)
     units = plan(ctx, stages)
     print(dry_run(ctx, units), flush=True)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from typing import Any
 
 import flax.struct
@@ -34,12 +35,15 @@ def fresh_adversaries(key: jax.Array, n: int, cfg: ppo.PPOConfig) -> ppo.TrainSt
     return herd.init_herd(key, n, tasks.STATE_DIM, PRIV_DIM, tasks.ACT_DIM, cfg)
 
 
-def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int) -> Any:
+def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int,
+                act: Callable[[pol.Policy], Any] = pol.carried_act) -> Any:
     """→ attack(policy, adversary, key, alpha) → (trained adversary, mean training return per iteration).
 
-    `policy` is the frozen `policy.Policy` under attack (acting as deployed); `adversary` a fresh `ppo.TrainState`
-    made outside the jitted program (`fresh_adversaries`, vmap for several seeds). The adversary sees s_t and
-    gets −r. α is a traced argument: one compiled program serves every α of a sweep.
+    `policy` is the frozen `policy.Policy` under attack, acting through `act(policy)` in the rollouts (default
+    `policy.carried_act`: as deployed, with ρ carried from step to step; `policy.act_fn` runs ρ over the window);
+    `adversary` a fresh `ppo.TrainState` made outside the jitted program (`fresh_adversaries`, vmap for several
+    seeds). The adversary sees s_t and gets −r. α is a traced argument: one compiled program serves every α of a
+    sweep.
     """
 
     def attack(policy: pol.Policy, adversary: ppo.TrainState, key: jax.Array, alpha: jax.Array):
@@ -51,7 +55,7 @@ def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, 
             adv1 = jax.tree.map(lambda x: x[None], c.adversary.params)  # one adversary group = all envs
             # α overrides each episode's own draw, so the attack's strength is exactly `alpha`
             s, _, tr_adv, stats = rollout.collect(env, None, c.env_state, k_roll, unroll, adv1,
-                                                  frozen_act=pol.carried_act(policy), alpha=alpha)
+                                                  frozen_act=act(policy), alpha=alpha)
             adversary, _ = ppo.update(c.adversary, jax.tree.map(lambda x: x[0], tr_adv), k_upd, cfg)
             n = jnp.maximum(jnp.sum(stats["done"]), 1)
             ret = jnp.sum(stats["return"] * stats["done"]) / n

@@ -50,6 +50,12 @@ def timed(fn, *args) -> tuple[float, float]:
     return compile_s, sorted(times)[1]
 
 
+def peak_bytes() -> int | None:
+    """The device's peak bytes in use so far (None where the backend keeps no statistics, e.g. the CPU)."""
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="hover")
@@ -99,7 +105,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     steps = S * n * args.envs * args.unroll * args.iterations
     split = {"compile_s": c_full, "wall_s": t_full, "rollout_s": rollout_s, "update_s": update_s,
              "env_steps": steps, "env_steps_per_s": steps / t_full,
-             "rollout_env_steps_per_s": steps / max(rollout_s, 1e-9)}
+             "rollout_env_steps_per_s": steps / max(rollout_s, 1e-9),
+             "peak_device_bytes": peak_bytes()}
     res = {"artifact": "profile_attack", "versions": versions(), "settings": vars(args), "split": split}
     write_json(Path(args.out) / "profile_attack.json", res)
     print(f"\ndevice: {jax.devices()[0].device_kind}; jax {jax.__version__}; {S} policies × {n} adversaries × "

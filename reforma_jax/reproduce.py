@@ -95,7 +95,7 @@ PRESETS = {
 # cost". CPU: 2 cores, the tiny plan (BENCHMARKS.md, "Reproducing the paper"), where
 # compiling is nearly all of it (its overhead is counted in "compile").
 RATES = {"gpu": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
-                 "attack": 1.44e7, "attack_adapt": 4.5e6, "eval": 1.0e7,
+                 "attack": 1.44e7, "attack_adapt": 9.4e6, "eval": 1.0e7,
                  "compile": 45.0, "compile_phase2": 20.0, "eval_compile": 30.0, "phase_overhead": 25.0},
          "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "herd_adapt": 2.5e4, "phase2": 1.0e4,
                  "attack": 5.0e4, "attack_adapt": 5.0e4, "eval": 5.0e4,

@@ -19,7 +19,8 @@ sys.path.pop(0)
 def test_the_default_budget_follows_the_committed_convergence_curves():
     b = attack.CONVERGED_BUDGET
     assert evaluate.DEFAULT_BUDGET == b
-    studied, longest = set(), 0
+    needed: dict[float, list[int]] = {}  # α → the iterations each study's curve calls for
+    longest = 0
     for path in attack.CONVERGED_BUDGET_CURVES:
         res = json.loads((ROOT / path).read_text())
         s = res["settings"]
@@ -32,12 +33,13 @@ def test_the_default_budget_follows_the_committed_convergence_curves():
             curve = res["summary"][f"{alpha:g}"]
             got = attack.budget_from_curve(curve["env_steps"], np.asarray(curve["strongest_mean"]), s["tolerance"])
             assert got == curve["budget_env_steps"]
-            if got is not None:  # converged within the curve: the budget is the rule's
-                assert b.at(alpha).iterations * per_iter == got
-            else:  # not converged: the longest attack measured
-                assert b.at(alpha).iterations * per_iter == curve["env_steps"][-1]
-            studied.add(attack.alpha_key(alpha))
+            # converged within the curve: the rule's budget; not converged: the longest attack measured
+            needed.setdefault(attack.alpha_key(alpha), []).append((curve["env_steps"][-1] if got is None else got)
+                                                                  // per_iter)
             longest = max(longest, curve["env_steps"][-1] // per_iter)
+    for alpha, its in needed.items():  # an α that several studies measured (tasks, α sets) takes the longest need
+        assert b.at(alpha).iterations == max(its), (alpha, its)
+    studied = set(needed)
     assert {attack.alpha_key(a) for a, _ in b.per_alpha} <= studied  # no per-α budget without its curve
     assert b.iterations == longest  # an α no study measured takes the longest attack measured
     assert b.rounds >= 2 and b.spread_limit == 0.01  # DESIGN §8: more adversaries where the spread exceeds 0.01

@@ -137,17 +137,21 @@ class AttackBudget:
 
 
 # The evaluation budget, from the committed convergence studies (DESIGN §8's rule, `budget_from_curve`; 3 fresh
-# adversaries against 2 policy seeds each of PPO, ROLAH and REFORMA on parity hover, 2048 envs × 32 steps per
-# iteration, to 26.2M env steps; tests/test_attack_budget.py checks these numbers against the files):
-# - attack_convergence_long.json (α_train and 1.5 α_train): at 0.6 the rule holds from 220 iterations (14.4M env
-#   steps); at α_train = 0.4 it does not hold within the 400 iterations trained (the last quarter still lowers the
-#   return by 0.008);
-# - attack_convergence_alphas.json (0.5 α_train and the paper's literal α): at 0.005, 0.01 and 0.015 the curve is flat
-#   from its first points, and the rule holds from 40 iterations (2.6M); at 0.2 it does not hold within 400.
+# adversaries against 2 policy seeds of each method studied, parity controller, 2048 envs × 32 steps per iteration,
+# to 26.2M env steps; where several studies measured one α, the longest need; tests/test_attack_budget.py checks
+# these numbers against the files):
+# - attack_convergence_long.json (hover; PPO, ROLAH, REFORMA; α_train and 1.5 α_train): at 0.6 the rule holds from
+#   220 iterations (14.4M env steps); at α_train = 0.4 it does not hold within the 400 iterations trained (the last
+#   quarter still lowers the return by 0.008);
+# - attack_convergence_alphas.json (hover; 0.5 α_train and the paper's literal α): at 0.005, 0.01 and 0.015 the curve
+#   is flat from its first points, and the rule holds from 40 iterations (2.6M); at 0.2 it does not hold within 400;
+# - attack_convergence_gate.json (gate; PPO, ROLAH, ROLAH-DR; α_train and 1.5 α_train): the rule holds from 380
+#   iterations at 0.4 and from 60 at 0.6, within hover's needs.
 # Where the rule does not hold (0.2, 0.4) and at every α no study measured, the budget is all 400 iterations: the
 # longest attack measured, not a converged one.
 CONVERGED_BUDGET_CURVES = ("experiments/results/figures/attack_convergence_long.json",
-                           "experiments/results/figures/attack_convergence_alphas.json")
+                           "experiments/results/figures/attack_convergence_alphas.json",
+                           "experiments/results/figures/attack_convergence_gate.json")
 
 
 @flax.struct.dataclass

@@ -137,6 +137,26 @@ def pending_units(task_cfg: tasks.TaskConfig, policies: Policy, store: Store, **
     return sum(store.get(d) is None for ds in dets.values() for d in ds)
 
 
+def prepare_evaluation(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
+                       fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
+                       budget: AttackBudget = DEFAULT_BUDGET) -> None:
+    """Compile the programs that `evaluate_policies` with these arguments runs, without running them: the clean
+    evaluation (every fixed condition is data to it) and the first attack round of each distinct budget among
+    `learned` (`attack.compile_ahead`). They land in the persistent compilation cache (`xla_cache`), from which the
+    evaluation's own calls load them; without a cache this does nothing. reproduce calls it in a thread while the
+    unit before runs."""
+    if not jax.config.jax_compilation_cache_dir:
+        return
+    env, keys, clean = _programs(task_cfg, policies.history_len, episodes, seed)
+    if fixed:
+        clean.lower(policies, tasks.Disturbance.parse(fixed[0])).compile()
+    shapes = {}  # one program per budget shape: the α of one budget share it (α is traced)
+    for _, alpha in learned or ():
+        shapes.setdefault(budget.at(alpha).iterations, alpha)
+    for alpha in shapes.values():
+        attack.compile_ahead(env, policies, alpha, budget, keys, selection_keys(seed, budget))
+
+
 def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
                       fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
                       budget: AttackBudget = DEFAULT_BUDGET, log=print,

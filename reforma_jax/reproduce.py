@@ -28,6 +28,7 @@ import dataclasses
 import json
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -107,7 +108,8 @@ class Unit:
     """One resumable piece of work: `done()` says whether its result is already kept, `run(progress)` makes it
     (progress(fraction) may be called as it goes), `estimate` is the device seconds it is expected to take. A
     `derived` unit (a table, a figure file, the report) only reads kept results and writes files: it always runs,
-    and computes nothing."""
+    and computes nothing. `prepare()`, where given, compiles the unit's programs without running them: `execute`
+    calls it in a thread while the unit before it runs."""
 
     stage: str
     name: str
@@ -115,6 +117,7 @@ class Unit:
     done: Callable[[], bool]
     run: Callable[[Callable[[float], None]], None]
     derived: bool = False
+    prepare: Callable[[], Any] | None = None
 
 
 def derived(stage: str, name: str, write: Callable[[], Any]) -> Unit:
@@ -135,6 +138,7 @@ class Context:
     methods: tuple[str, ...]
     backend: str  # whose RATES the estimates use: this machine's backend, or --estimate-for
     deadline: float | None = None  # perf_counter() past which no unit starts and training stops at a chunk
+    ahead: bool = True  # compile the next unit's programs while one runs (`Unit.prepare`; --no-ahead turns it off)
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     counted: set = dataclasses.field(default_factory=set)  # program shapes and (run, condition) units estimated
 
@@ -211,7 +215,12 @@ def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train", twin: Path 
         if s["interrupted"]:
             raise Stopped(f"training {label} stopped at a checkpoint")
 
-    return Unit(stage, label, _train_estimate(ctx, cfg, shared=twin is not None), lambda: _finished(d), run)
+    def prepare() -> None:  # the phases still to train: phase 2 only when phase 1 is the twin's or is finished here
+        in_phase2 = twin is not None or checkpoint.latest_step(RunDir(d).phase("phase2").checkpoints) is not None
+        train.precompile(cfg, phase1=not in_phase2)
+
+    return Unit(stage, label, _train_estimate(ctx, cfg, shared=twin is not None), lambda: _finished(d), run,
+                prepare=prepare)
 
 
 def run_of(ctx: Context, controller: str, task: str, method: str) -> tuple[TrainConfig, Path]:
@@ -294,8 +303,15 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
 
         _evaluate(ctx, c, policies, fixed, learned, ctx.store, log=after_condition)
 
+    def prepare() -> None:  # a run trained by an earlier unit of the plan (Table IV's next run is not yet)
+        if _finished(d):
+            c, policies = evaluate.load_run(d)
+            evaluate.prepare_evaluation(c.task_config(), policies, episodes=ctx.preset.episodes,
+                                        seed=ctx.preset.eval_seed, fixed=fixed, learned=learned,
+                                        budget=ctx.preset.budget)
+
     return Unit(stage, label, _eval_estimate(ctx, cfg, learned, fixed, d),
-                lambda: _conditions_done(ctx, d, fixed, learned), run)
+                lambda: _conditions_done(ctx, d, fixed, learned), run, prepare=prepare)
 
 
 def suite_conditions() -> tuple[tuple[str, ...], list[tuple[str, float]]]:
@@ -534,9 +550,49 @@ def _left(times: dict[str, float], stage: str, u: Unit) -> float:
     return times[key] if key in times else max(u.estimate - times.get(key + ":partial", 0.0), 0.0)
 
 
+class _Ahead:
+    """The next unit's programs, compiled in a thread while the current unit runs (`Unit.prepare`): the device
+    trains one run while the host compiles the next. A unit waits for its own before it starts, so nothing is
+    compiled twice; a prepare that fails is reported, and the unit then compiles when it runs (where the same
+    error, if it is one, stops it)."""
+
+    def __init__(self) -> None:
+        self.unit: Unit | None = None
+        self.thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+
+    def start(self, u: Unit) -> None:
+        def work() -> None:
+            try:
+                u.prepare()
+            except Exception as e:  # noqa: BLE001 (reported when the unit starts)
+                self.error = e
+
+        self.unit, self.error = u, None
+        self.thread = threading.Thread(target=work, name=f"compile {u.name}", daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        """Wait for a compile still running: the process must not exit while XLA compiles in a thread."""
+        if self.thread is not None and self.thread.is_alive():
+            print(f"finishing the compile of {self.unit.stage}/{self.unit.name} started ahead (up to a compile's "
+                  "time) before stopping", file=sys.stderr, flush=True)
+            self.thread.join()
+
+    def wait(self, u: Unit) -> None:
+        if self.unit is not u:
+            return
+        self.thread.join()
+        if self.error is not None:
+            print(f"compiling {u.stage}/{u.name} ahead failed ({self.error!r}); it compiles when it starts",
+                  file=sys.stderr, flush=True)
+        self.unit = None
+
+
 def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str, Any]:
     """Run every unit that is not done, stage by stage, with a progress bar per stage (its total is the stage's
-    estimated seconds, so its rate and ETA read in estimated device seconds)."""
+    estimated seconds, so its rate and ETA read in estimated device seconds). With `ctx.ahead`, the next unit of
+    the stage that can be prepared compiles in a thread while one runs."""
     from tqdm import tqdm
 
     times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
@@ -548,23 +604,32 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
         bar = tqdm(total=max(sum(est.values()), 1e-9), disable=not progress, desc=f"{stage} ({len(pending)}/"
                    f"{len(todo)} to do)", unit="s", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} est. s "
                    "[{elapsed}<{remaining}]")
-        for u in pending:
-            ctx.check_time()
-            base = bar.n
-            t0 = time.perf_counter()
-            key = f"{stage}/{u.name}"
-            try:
-                u.run(lambda f, base=base, e=est[u.name], bar=bar: bar.update(base + f * e - bar.n))
-            except (Stopped, KeyboardInterrupt):
-                if not u.derived:  # the time a unit stopped part-way took counts when it finishes
-                    times[key + ":partial"] = times.get(key + ":partial", 0.0) + time.perf_counter() - t0
+        ahead = _Ahead()
+        try:
+            for i, u in enumerate(pending):
+                ctx.check_time()
+                base = bar.n
+                t0 = time.perf_counter()  # a unit's time includes waiting for what was compiled ahead for it
+                key = f"{stage}/{u.name}"
+                ahead.wait(u)
+                nxt = next((v for v in pending[i + 1:] if v.prepare is not None), None)
+                # not for a unit that the time limit will not let start (this one is expected to end past it)
+                if ctx.ahead and nxt is not None and (ctx.deadline is None or t0 + est[u.name] < ctx.deadline):
+                    ahead.start(nxt)
+                try:
+                    u.run(lambda f, base=base, e=est[u.name], bar=bar: bar.update(base + f * e - bar.n))
+                except (Stopped, KeyboardInterrupt):
+                    if not u.derived:  # the time a unit stopped part-way took counts when it finishes
+                        times[key + ":partial"] = times.get(key + ":partial", 0.0) + time.perf_counter() - t0
+                        runlog.write_json(_timings_path(ctx), times)
+                    raise
+                if not u.derived:
+                    times[key] = times.pop(key + ":partial", 0.0) + time.perf_counter() - t0
                     runlog.write_json(_timings_path(ctx), times)
-                raise
-            if not u.derived:
-                times[key] = times.pop(key + ":partial", 0.0) + time.perf_counter() - t0
-                runlog.write_json(_timings_path(ctx), times)
-                computed.append(key)
-            bar.update(base + est[u.name] - bar.n)
+                    computed.append(key)
+                bar.update(base + est[u.name] - bar.n)
+        finally:  # a stop or an error: the compile running ahead finishes before the process may exit
+            ahead.close()
         bar.close()
     return {"computed": computed, "store_puts": ctx.store.puts, "store_hits": ctx.store.hits}
 
@@ -623,6 +688,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--time-limit", type=float, default=None, metavar="S",
                     help="stop cleanly after S seconds (a job's limit); the same command continues")
     ap.add_argument("--no-cache", action="store_true", help="no persistent XLA compilation cache")
+    ap.add_argument("--no-ahead", action="store_true",
+                    help="compile each run's programs when it starts, not while the run before it trains")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -669,7 +736,8 @@ def main(argv: list[str] | None = None) -> int:
         enable()
     ctx = Context(out=out, preset=preset, controllers=controllers, tasks=only_tasks or TASKS,
                   store=Store(out / "store"), methods=chosen, backend=device,
-                  deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit)
+                  deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit,
+                  ahead=not args.no_ahead)
     units = plan(ctx, stages)
     print(dry_run(ctx, units), flush=True)
     if args.dry_run:

@@ -247,11 +247,13 @@ def _mean(x: np.ndarray) -> float:
 
 
 # --- the host loop --------------------------------------------------------------------------------------------
-def _compiled(program: Trainer, carry: Any) -> tuple[Any, Any, float]:
-    """The seeds-vmapped chunk compiled for this carry's shapes (once per program and shapes: a resume in the same
-    process neither retraces nor recompiles), the jitted vmapped evaluation, and the compile seconds. The carry
-    must be placed on the program's mesh (`sharding.place`); the chunk returns it on the same shardings."""
-    key = (jax.tree.structure(carry), tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(carry)))
+def _compiled(program: Trainer, carry: Any, eval_keys: jax.Array | None = None) -> tuple[Any, Any, float]:
+    """The seeds-vmapped chunk and evaluation compiled for this carry's shapes (once per program and shapes: a resume
+    or a `precompile`d run in the same process neither retraces nor recompiles), and the compile seconds; without
+    `eval_keys` the evaluation is jitted only (compiled at its first call). The carry must be placed on the program's
+    mesh (`sharding.place`); the chunk returns it on the same shardings."""
+    key = (jax.tree.structure(carry), tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(carry)),
+           None if eval_keys is None else eval_keys.shape)
     t0 = time.perf_counter()
     if key not in program.compiled:
         shardings = shd.carry_shardings(program.mesh, carry)
@@ -263,8 +265,36 @@ def _compiled(program: Trainer, carry: Any) -> tuple[Any, Any, float]:
 
         compiled = jax.jit(chunk, donate_argnums=0).lower(carry).compile()
         evaluate = jax.jit(jax.vmap(program.evaluate, in_axes=(0, None), spmd_axis_name=shd.SEEDS))
+        if eval_keys is not None:
+            evaluate = evaluate.lower(carry, eval_keys).compile()
         program.compiled[key] = (compiled, evaluate)
     return (*program.compiled[key], time.perf_counter() - t0)
+
+
+def _phase2_keys(seed_keys: jax.Array) -> jax.Array:
+    return jax.vmap(jax.random.fold_in, in_axes=(0, None))(seed_keys, 2)
+
+
+def precompile(cfg: TrainConfig, *, devices: int | None = None, phase1: bool = True) -> float:
+    """Compile a run's programs into this process's caches without training or writing anything, so that a later
+    `run` of the same config and device count starts its first chunk at once: phase 1's chunk and evaluation (not
+    with `phase1=False`: a run that starts from its twin's phase 1), and phase 2's where the method has one. The
+    initial carries are built and dropped, which compiles their setup programs too (the envs' reset). reproduce
+    calls it in a thread for the next run while one trains. One process only; returns the seconds it took."""
+    if jax.process_count() > 1:
+        raise ValueError("precompile: one process only (several processes compile together in `run`)")
+    t0 = time.perf_counter()
+    mesh = shd.make_mesh(cfg, devices)
+    eval_keys, seed_keys = eval_keys_for(cfg), seed_keys_for(cfg)
+    carry = shd.place(mesh, make_train(cfg, mesh).init_seeds(seed_keys))
+    if phase1:
+        _compiled(make_train(cfg, mesh), carry, eval_keys)
+    if cfg.has_adaptation:
+        adapter = make_adapt(cfg, mesh)
+        _compiled(adapter, shd.place(mesh, adapter.init_seeds(carry, _phase2_keys(seed_keys))), eval_keys)
+    return time.perf_counter() - t0
+
+
 def _rows(cfg: TrainConfig, log: cb.PhaseLog, chunk: int, m: dict[str, np.ndarray]) -> list[dict]:
     """The metrics rows of chunk `chunk` (0-based): one per iteration, means over seeds plus per-seed returns (and,
     with a herd, every adversary's score and the worst k at each scoring)."""
@@ -309,12 +339,9 @@ def _drive(cfg: TrainConfig, name: str, program: Trainer, carry: Any, files: Any
            deadline: float | None = None) -> tuple[Any, dict[str, Any]]:
     """Run one phase's chunks from the carry's iteration to the end, or to a Ctrl-C / SIGTERM, the `deadline`
     (a time.perf_counter() value) or `max_chunks` (for tests); the callbacks log, evaluate, checkpoint and plot."""
-    compiled, eval_all, compile_s = _compiled(program, carry)
-    if jax.process_count() > 1:  # the evaluation compiled now too, then all processes start together
-        t0 = time.perf_counter()
-        eval_all = eval_all.lower(carry, eval_keys).compile()
+    compiled, eval_all, compile_s = _compiled(program, carry, eval_keys)
+    if jax.process_count() > 1:  # all processes start together
         shd.barrier("compiled")
-        compile_s += time.perf_counter() - t0
     done_iters = int(np.asarray(shd.to_host(carry.iteration))[0])
     log = cb.PhaseLog(name=name, files=files, start_chunk=done_iters // cfg.iters_per_chunk, num_chunks=num_chunks,
                       iters_per_chunk=cfg.iters_per_chunk, steps_per_iter=cfg.steps_per_iter, t_start=t_start,
@@ -447,8 +474,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     if cfg.has_adaptation and not interrupted:
         adapter = make_adapt(cfg, mesh)
         phase1 = carry if jax.process_count() == 1 else shd.to_host(carry)  # phase 2's init is per process
-        carry2 = shd.place(mesh, adapter.init_seeds(phase1, jax.vmap(jax.random.fold_in, in_axes=(0, None))(
-            seed_keys, 2)))
+        carry2 = shd.place(mesh, adapter.init_seeds(phase1, _phase2_keys(seed_keys)))
         if in_phase2:
             carry2 = shd.place(mesh, _restore(p2.checkpoints, carry2, cfg))
         carry2, summary["phase2"] = _drive(cfg, "phase2", adapter, carry2, p2, cfg.adapt_iters // cfg.iters_per_chunk,

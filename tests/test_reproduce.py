@@ -39,6 +39,7 @@ def paper_dir(tmp_path_factory):
                        capture_output=True, text=True, timeout=1800)
     assert p.returncode == 0, f"exit {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-6000:]}"
     assert re.search(r"done in \d+ s: [1-9]\d* unit\(s\) computed", p.stdout), p.stdout[-3000:]
+    assert "ahead failed" not in p.stderr, p.stderr[-3000:]
     return out
 
 
@@ -68,6 +69,16 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
     out = capsys.readouterr().out
     assert re.search(r"\| all \| \d+ \| \| 0 \(0\.0 min\)", out), out  # the plan: nothing left to do
     assert re.search(r": 0 unit\(s\) computed, 0 new result\(s\) kept, [1-9]\d* found in the store", out), out
+
+
+def test_a_run_compiled_ahead_starts_training_at_once(paper_dir):
+    """The train stage compiles each run's programs while the run before it trains (`train.precompile`): every run
+    but the plan's first starts its phases without compiling."""
+    runs = {m: RunDir(next((paper_dir / "runs").glob(f"parity-hover-{m}-??????????"))).read_summary()
+            for m in METHODS}
+    assert runs["rolah"]["phase1"]["compile_s"] > 1.0  # the first run compiles its own
+    assert runs["reforma"]["phase1"]["compile_s"] < 0.5 and runs["reforma"]["phase2"]["compile_s"] < 0.5
+    assert runs["reforma-n"]["phase2"]["compile_s"] < 0.5
 
 
 def test_reforma_n_starts_phase_2_from_reforma_s_phase_1(paper_dir):
@@ -160,6 +171,45 @@ def test_a_unit_stopped_part_way_counts_its_time_when_it_finishes(tmp_path):
     times = json.loads((tmp_path / "timings.json").read_text())
     assert res["computed"] == ["evaluate/u"] and set(times) == {"evaluate/u"}
     assert times["evaluate/u"] >= first["evaluate/u:partial"] + 0.1  # both runs
+
+
+def test_the_next_unit_compiles_while_one_runs(tmp_path, capsys):
+    """`execute` prepares the next unit in a thread while one runs and waits for it before that unit starts; a
+    prepare that fails is reported and its unit still runs; a unit the time limit will not let start is not
+    prepared; with `ahead` off nothing is."""
+    ctx = reproduce.Context(out=tmp_path, preset=reproduce.PRESETS["tiny"], controllers=("parity",),
+                            tasks=("hover",), store=reproduce.Store(tmp_path / "store"), methods=("ppo",),
+                            backend="cpu")
+    log = []
+
+    def unit(name, fail=False, seconds=0.0):
+        def prepare():
+            time.sleep(0.3)  # longer than the unit before it: the next unit must wait for it
+            if fail:
+                raise RuntimeError("no compiler")
+            log.append(f"prepared {name}")
+
+        def run(_progress):
+            time.sleep(seconds)
+            log.append(f"ran {name}")
+
+        return reproduce.Unit("train", name, 1.0, lambda: False, run, prepare=prepare)
+
+    reproduce.execute(ctx, [unit("a"), unit("b"), unit("c", fail=True)], progress=False)
+    assert log == ["ran a", "prepared b", "ran b", "ran c"]  # a's own prepare is not called: it runs first
+    assert "compiling train/c ahead failed (RuntimeError('no compiler'))" in capsys.readouterr().err
+    times = json.loads((tmp_path / "timings.json").read_text())
+    assert times["train/b"] >= 0.25  # its wait for the compile counts in its time
+
+    log.clear()
+    ctx.deadline = time.perf_counter() + 0.5  # d's estimate (1 s) ends past it: e would not start
+    with pytest.raises(reproduce.Stopped):
+        reproduce.execute(ctx, [unit("d", seconds=0.6), unit("e")], progress=False)
+    assert log == ["ran d"]
+    log.clear()
+    ctx.deadline, ctx.ahead = None, False
+    reproduce.execute(ctx, [unit("f"), unit("g")], progress=False)
+    assert log == ["ran f", "ran g"]
 
 
 def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, tmp_path):

@@ -251,6 +251,22 @@ def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: A
     return res
 
 
+def compile_ahead(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, score_keys: jax.Array,
+                  select_keys: jax.Array | None = None) -> None:
+    """Compile the first round of `learned_attack` with these arguments for their shapes, without running it: the
+    persistent compilation cache keeps the program for the call that runs it (reproduce compiles the next
+    evaluation's attacks while one runs). A later round against fewer policies is another shape, not compiled here."""
+    budget = budget.at(alpha)
+    program = make_learned_attack(env, budget, int(score_keys.shape[0]),
+                                  0 if select_keys is None else int(select_keys.shape[0]))
+    S, key = jax.tree.leaves(policies)[0].shape[0], jax.random.PRNGKey(0)
+    one = jax.eval_shape(lambda k: fresh_adversaries(k, budget.seeds, budget.ppo), key)
+    fresh = jax.tree.map(lambda x: jax.ShapeDtypeStruct((S,) + x.shape, x.dtype), one)
+    keys = jax.ShapeDtypeStruct((S, budget.seeds) + key.shape, key.dtype)
+    sel = score_keys if select_keys is None else select_keys
+    program.lower(policies, fresh, keys, score_keys, sel, jnp.float32(alpha)).compile()
+
+
 def merge_rounds(res: AttackResult, new: AttackResult, more: np.ndarray) -> AttackResult:
     """`res` [S, n] and another round `new` → [S, n + n'], where `new`'s adversaries count only for the policies in
     `more` [S] (bool); the strongest is re-picked among each policy's valid adversaries. `new` is [S, n'], or

@@ -88,12 +88,14 @@ PRESETS = {
 # Rates for --dry-run's estimates before anything has run in DIR (then DIR/timings.json replaces them): env steps/s
 # of all seeds together per kind of training run ("herd_adapt": REFORMA's and REFORMA-n's phase 1), of the learned
 # attack ("attack_adapt": against a policy with ρ) and of a clean evaluation; seconds to compile a training phase
-# ("compile", "compile_phase2") and one policy shape's evaluation programs ("eval_compile"); seconds per training
-# phase outside compiling and training ("phase_overhead": the periodic and final evaluations, checkpoints, export).
+# ("compile", "compile_phase2") and one evaluation program ("eval_compile": a policy shape's learned attack of one
+# budget length, the first with its clean evaluation; profile_attack.py measured 16–43 s on the GPU); seconds per
+# training phase outside compiling and training ("phase_overhead": the periodic and final evaluations, checkpoints,
+# export).
 # GPU: one NVIDIA H200, 10 vmapped seeds, the train stage of parity hover (BENCHMARKS.md, "Reproducing the paper");
 # the attack rates from experiments/profile_attack.py at the evaluation's shape (10 policies × 3 adversaries × 2048
-# envs; trained PPO and REFORMA policies, "Where the attack's time goes"), the clean evaluation's from "Evaluation
-# cost". CPU: 2 cores, the tiny plan (BENCHMARKS.md, "Reproducing the paper"), where
+# envs; PPO's policies, and REFORMA-shaped ones with ρ carried, "Where the attack's time goes"), the clean
+# evaluation's from "Evaluation cost". CPU: 2 cores, the tiny plan (BENCHMARKS.md, "Reproducing the paper"), where
 # compiling is nearly all of it (its overhead is counted in "compile").
 RATES = {"gpu": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
                  "attack": 1.44e7, "attack_adapt": 9.4e6, "eval": 1.0e7,
@@ -241,16 +243,18 @@ def fig3_methods() -> tuple[str, ...]:
 # --- evaluation units ----------------------------------------------------------------------------------------------
 def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, float]], fixed: tuple[str, ...],
                    d: Path | None = None) -> float:
-    """Run time of the conditions, plus compiling their two programs (the clean and the learned attack) the first
-    time the plan meets this task's policy shape: later runs of that shape reuse them (evaluate.evaluation_env).
+    """Run time of the conditions, plus compiling their programs the first time the plan meets them: one learned
+    attack per policy shape and budget length (`AttackBudget.at`: 40, 220 and 400 iterations are three programs),
+    the clean evaluation with the first; later runs of that shape reuse them (evaluate.evaluation_env).
     A learned condition counts one round of adversaries at its α's budget (`AttackBudget.at`); a further round,
     where their spread calls for it, is not foreseen. A condition that an earlier unit of the plan evaluates on the
     same run `d` (Fig. 3's α that are Table II's) is one unit of the store: counted once."""
     r = _rates(ctx)
     b = ctx.preset.budget
     shape = (cfg.task, cfg.controller, cfg.spec.adaptation, cfg.seeds)
-    first = shape not in ctx.counted
-    ctx.counted.add(shape)
+    programs = {(shape, b.at(a).iterations) for _, a in learned}
+    new_programs = len(programs - ctx.counted)
+    ctx.counted.update(programs)
     new_fixed = [n for n in fixed if d is None or (d, n) not in ctx.counted]
     new_learned = [a for _, a in learned if d is None or (d, alpha_key(a)) not in ctx.counted]
     if d is not None:
@@ -258,7 +262,7 @@ def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, floa
     clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
     attack_steps = sum(b.at(alpha).env_steps for alpha in new_learned) * b.seeds * cfg.seeds
     rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
-    return len(new_fixed) * clean + attack_steps / rate + (r["eval_compile"] if first else 0.0)
+    return len(new_fixed) * clean + attack_steps / rate + r["eval_compile"] * new_programs
 
 
 def _fig4_estimate(ctx: Context, cfg: TrainConfig) -> float:

@@ -617,8 +617,10 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
                 key = f"{stage}/{u.name}"
                 ahead.wait(u)
                 nxt = next((v for v in pending[i + 1:] if v.prepare is not None), None)
-                # not for a unit that the time limit will not let start (this one is expected to end past it)
-                if ctx.ahead and nxt is not None and (ctx.deadline is None or t0 + est[u.name] < ctx.deadline):
+                # one at a time, and not for a unit that the time limit will not let start (this one is expected to
+                # end past it)
+                if (ctx.ahead and nxt is not None and ahead.unit is None
+                        and (ctx.deadline is None or t0 + est[u.name] < ctx.deadline)):
                     ahead.start(nxt)
                 try:
                     u.run(lambda f, base=base, e=est[u.name], bar=bar: bar.update(base + f * e - bar.n))

@@ -195,8 +195,10 @@ def test_the_next_unit_compiles_while_one_runs(tmp_path, capsys):
 
         return reproduce.Unit("train", name, 1.0, lambda: False, run, prepare=prepare)
 
-    reproduce.execute(ctx, [unit("a"), unit("b"), unit("c", fail=True)], progress=False)
-    assert log == ["ran a", "prepared b", "ran b", "ran c"]  # a's own prepare is not called: it runs first
+    between = reproduce.Unit("train", "x", 0.0, lambda: False, lambda _p: log.append("ran x"))  # nothing to prepare
+    reproduce.execute(ctx, [unit("a"), between, unit("b"), unit("c", fail=True)], progress=False)
+    # a's own prepare is not called (it runs first), b's once (not again at x)
+    assert log == ["ran a", "ran x", "prepared b", "ran b", "ran c"]
     assert "compiling train/c ahead failed (RuntimeError('no compiler'))" in capsys.readouterr().err
     times = json.loads((tmp_path / "timings.json").read_text())
     assert times["train/b"] >= 0.25  # its wait for the compile counts in its time

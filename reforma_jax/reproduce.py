@@ -140,7 +140,7 @@ class Context:
     methods: tuple[str, ...]
     backend: str  # whose RATES the estimates use: this machine's backend, or --estimate-for
     deadline: float | None = None  # perf_counter() past which no unit starts and training stops at a chunk
-    ahead: bool = True  # compile the next unit's programs while one runs (`Unit.prepare`; --no-ahead turns it off)
+    ahead: bool = True  # compile the next unit's programs while one runs (`Unit.prepare`; --ahead)
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     counted: set = dataclasses.field(default_factory=set)  # program shapes and (run, condition) units estimated
 
@@ -694,8 +694,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--time-limit", type=float, default=None, metavar="S",
                     help="stop cleanly after S seconds (a job's limit); the same command continues")
     ap.add_argument("--no-cache", action="store_true", help="no persistent XLA compilation cache")
-    ap.add_argument("--no-ahead", action="store_true",
-                    help="compile each run's programs when it starts, not while the run before it trains")
+    ap.add_argument("--ahead", choices=("auto", "on", "off"), default="auto",
+                    help="compile each unit's programs while the unit before it runs (auto: on where a GPU runs the "
+                         "units, off on a CPU, where compiling and running share the cores)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -743,7 +744,7 @@ def main(argv: list[str] | None = None) -> int:
     ctx = Context(out=out, preset=preset, controllers=controllers, tasks=only_tasks or TASKS,
                   store=Store(out / "store"), methods=chosen, backend=device,
                   deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit,
-                  ahead=not args.no_ahead)
+                  ahead=args.ahead == "on" or (args.ahead == "auto" and backend != "cpu"))
     units = plan(ctx, stages)
     print(dry_run(ctx, units), flush=True)
     if args.dry_run:

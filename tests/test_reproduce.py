@@ -39,7 +39,6 @@ def paper_dir(tmp_path_factory):
                        capture_output=True, text=True, timeout=1800)
     assert p.returncode == 0, f"exit {p.returncode}\n{p.stdout[-3000:]}\n{p.stderr[-6000:]}"
     assert re.search(r"done in \d+ s: [1-9]\d* unit\(s\) computed", p.stdout), p.stdout[-3000:]
-    assert "ahead failed" not in p.stderr, p.stderr[-3000:]
     return out
 
 
@@ -71,16 +70,6 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
     assert re.search(r": 0 unit\(s\) computed, 0 new result\(s\) kept, [1-9]\d* found in the store", out), out
 
 
-def test_a_run_compiled_ahead_starts_training_at_once(paper_dir):
-    """The train stage compiles each run's programs while the run before it trains (`train.precompile`): every run
-    but the plan's first starts its phases without compiling."""
-    runs = {m: RunDir(next((paper_dir / "runs").glob(f"parity-hover-{m}-??????????"))).read_summary()
-            for m in METHODS}
-    assert runs["rolah"]["phase1"]["compile_s"] > 1.0  # the first run compiles its own
-    assert runs["reforma"]["phase1"]["compile_s"] < 0.5 and runs["reforma"]["phase2"]["compile_s"] < 0.5
-    assert runs["reforma-n"]["phase2"]["compile_s"] < 0.5
-
-
 def test_reforma_n_starts_phase_2_from_reforma_s_phase_1(paper_dir):
     """DESIGN §7: the pair shares phase 1 (the same program on the same seeds: tests/test_rma.py), so the plan
     trains it once; REFORMA-n's run records where its phase 1 comes from, and only its phase 2 is its own."""
@@ -110,6 +99,7 @@ def test_dry_run_and_only(paper_dir, tmp_path, capsys):
     (["--preset", "huge"], "unknown preset 'huge'"),
     (["--seeds", "0"], "--seeds must be >= 1"),
     (["--time-limit", "-1"], "--time-limit must be > 0"),
+    (["--ahead", "maybe"], "--ahead: invalid choice: 'maybe'"),
 ])
 def test_bad_input_names_itself(tmp_path, capsys, argv, message):
     with pytest.raises(SystemExit) as e:

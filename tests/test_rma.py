@@ -187,7 +187,9 @@ def test_two_phase_run_resumes_from_either_phase_and_lowers_mse(tmp_path):
     d = tmp_path / "rf"
     # max_chunks counts per phase: phase 1 (2 chunks) completes, phase 2 (3 chunks) stops after 2: no policy yet
     assert cfg.num_chunks == 2 and cfg.adapt_iters == 3 * cfg.iters_per_chunk
+    train.precompile(cfg)  # both phases' programs, as reproduce compiles a run while the one before it trains:
     s = train.run(cfg, d, progress=False, max_chunks=2)
+    assert s["phase1"]["compile_s"] < 0.5 and s["phase2"]["compile_s"] < 0.5  # the run compiles nothing itself
     assert s["interrupted"] and not s["phase1"]["interrupted"]
     assert s["phase2"]["env_steps_per_seed"] == 2 * cfg.steps_per_iter * cfg.iters_per_chunk
     assert checkpoint.latest_step(d / "checkpoints_phase2") == 2 * cfg.iters_per_chunk

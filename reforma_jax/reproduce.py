@@ -275,22 +275,27 @@ def _fig4_estimate(ctx: Context, cfg: TrainConfig) -> float:
     return r["eval_compile"] + attack_s + (staircase_steps + calibration_steps) / r["eval"]
 
 
+def _eval_kw(ctx: Context, fixed: tuple[str, ...], learned: list[tuple[str, float]]) -> dict[str, Any]:
+    """The preset's evaluation settings for these conditions (what `evaluate.evaluate_policies`, `pending_units` and
+    `prepare_evaluation` take besides the task and the policies)."""
+    return {"episodes": ctx.preset.episodes, "seed": ctx.preset.eval_seed, "fixed": fixed, "learned": learned,
+            "budget": ctx.preset.budget}
+
+
 def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: list[tuple[str, float]]) -> bool:
     """Whether every unit of these conditions of run `d` is in the store (False while the run is not trained)."""
     if not _finished(d):
         return False
     cfg, policies = evaluate.load_run(d)
-    return evaluate.pending_units(cfg.task_config(), policies, Store(ctx.store.root), episodes=ctx.preset.episodes,
-                                  seed=ctx.preset.eval_seed, fixed=fixed, learned=learned,
-                                  budget=ctx.preset.budget) == 0
+    return evaluate.pending_units(cfg.task_config(), policies, Store(ctx.store.root),
+                                  **_eval_kw(ctx, fixed, learned)) == 0
 
 
 def _evaluate(ctx: Context, cfg: TrainConfig, policies: Any, fixed: tuple[str, ...],
               learned: list[tuple[str, float]], store: Store, log: Callable[[str], None] = lambda _: None
               ) -> dict[str, list]:
-    return evaluate.evaluate_policies(cfg.task_config(), policies, episodes=ctx.preset.episodes,
-                                      seed=ctx.preset.eval_seed, fixed=fixed, learned=learned,
-                                      budget=ctx.preset.budget, log=log, store=store)
+    return evaluate.evaluate_policies(cfg.task_config(), policies, log=log, store=store,
+                                      **_eval_kw(ctx, fixed, learned))
 
 
 def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[str, ...],
@@ -310,9 +315,7 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
     def prepare() -> None:  # a run trained by an earlier unit of the plan (Table IV's next run is not yet)
         if _finished(d):
             c, policies = evaluate.load_run(d)
-            evaluate.prepare_evaluation(c.task_config(), policies, episodes=ctx.preset.episodes,
-                                        seed=ctx.preset.eval_seed, fixed=fixed, learned=learned,
-                                        budget=ctx.preset.budget)
+            evaluate.prepare_evaluation(c.task_config(), policies, **_eval_kw(ctx, fixed, learned))
 
     return Unit(stage, label, _eval_estimate(ctx, cfg, learned, fixed, d),
                 lambda: _conditions_done(ctx, d, fixed, learned), run, prepare=prepare)

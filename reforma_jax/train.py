@@ -286,9 +286,10 @@ def precompile(cfg: TrainConfig, *, devices: int | None = None, phase1: bool = T
     t0 = time.perf_counter()
     mesh = shd.make_mesh(cfg, devices)
     eval_keys, seed_keys = eval_keys_for(cfg), seed_keys_for(cfg)
-    carry = shd.place(mesh, make_train(cfg, mesh).init_seeds(seed_keys))
+    trainer = make_train(cfg, mesh)
+    carry = shd.place(mesh, trainer.init_seeds(seed_keys))
     if phase1:
-        _compiled(make_train(cfg, mesh), carry, eval_keys)
+        _compiled(trainer, carry, eval_keys)
     if cfg.has_adaptation:
         adapter = make_adapt(cfg, mesh)
         _compiled(adapter, shd.place(mesh, adapter.init_seeds(carry, _phase2_keys(seed_keys))), eval_keys)

@@ -219,6 +219,15 @@ def _spread(selection: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.array([np.std(row[ok]) for row, ok in zip(selection, valid, strict=True)])
 
 
+def _round_setup(env: tasks.Env, alpha: float, budget: AttackBudget, score_keys: jax.Array,
+                 select_keys: jax.Array | None) -> tuple[AttackBudget, Any, jax.Array]:
+    """α's budget, its round program and the selection keys (the scoring ones when there is no separate set)."""
+    budget = budget.at(alpha)
+    program = make_learned_attack(env, budget, int(score_keys.shape[0]),
+                                  0 if select_keys is None else int(select_keys.shape[0]))
+    return budget, program, score_keys if select_keys is None else select_keys
+
+
 def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, keys: jax.Array,
                    score_keys: jax.Array, select_keys: jax.Array | None = None) -> AttackResult:
     """Train `budget.seeds` fresh adversaries against each of the stacked frozen `policies` [S] at α and score them
@@ -227,10 +236,7 @@ def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: A
     policies only. `keys` [S] root each policy's adversaries (their init and training streams, one pair per round),
     so a policy's result does not depend on which others are attacked with it. The one learned attack: evaluation,
     the latent figures, the calibration and the videos use it. `budget.per_alpha` applies (`AttackBudget.at`)."""
-    budget = budget.at(alpha)
-    program = make_learned_attack(env, budget, int(score_keys.shape[0]),
-                                  0 if select_keys is None else int(select_keys.shape[0]))
-    sel = score_keys if select_keys is None else select_keys
+    budget, program, sel = _round_setup(env, alpha, budget, score_keys, select_keys)
 
     def one_round(r: int, which: np.ndarray | None = None) -> AttackResult:
         """Round r against the policies `which` (None: all)."""
@@ -256,14 +262,11 @@ def compile_ahead(env: tasks.Env, policies: pol.Policy, alpha: float, budget: At
     """Compile the first round of `learned_attack` with these arguments for their shapes, without running it: the
     persistent compilation cache keeps the program for the call that runs it (reproduce compiles the next
     evaluation's attacks while one runs). A later round against fewer policies is another shape, not compiled here."""
-    budget = budget.at(alpha)
-    program = make_learned_attack(env, budget, int(score_keys.shape[0]),
-                                  0 if select_keys is None else int(select_keys.shape[0]))
+    budget, program, sel = _round_setup(env, alpha, budget, score_keys, select_keys)
     S, key = jax.tree.leaves(policies)[0].shape[0], jax.random.PRNGKey(0)
     one = jax.eval_shape(lambda k: fresh_adversaries(k, budget.seeds, budget.ppo), key)
     fresh = jax.tree.map(lambda x: jax.ShapeDtypeStruct((S,) + x.shape, x.dtype), one)
     keys = jax.ShapeDtypeStruct((S, budget.seeds) + key.shape, key.dtype)
-    sel = score_keys if select_keys is None else select_keys
     program.lower(policies, fresh, keys, score_keys, sel, jnp.float32(alpha)).compile()
 
 

@@ -85,24 +85,42 @@ PRESETS = {
                    fig4_episodes=(2, 4)),
 }
 
-# Rates for --dry-run's estimates before anything has run in DIR (then DIR/timings.json replaces them): env steps/s
-# of all seeds together per kind of training run ("herd_adapt": REFORMA's and REFORMA-n's phase 1), of the learned
-# attack ("attack_adapt": against a policy with ρ) and of a clean evaluation; seconds to compile a training phase
-# ("compile", "compile_phase2") and one evaluation program ("eval_compile": a policy shape's learned attack of one
-# budget length, the first with its clean evaluation; profile_attack.py measured 16–43 s on the GPU); seconds per
-# training phase outside compiling and training ("phase_overhead": the periodic and final evaluations, checkpoints,
-# export).
-# GPU: one NVIDIA H200, 10 vmapped seeds, the train stage of parity hover (BENCHMARKS.md, "Reproducing the paper");
-# the attack rates from experiments/profile_attack.py at the evaluation's shape (10 policies × 3 adversaries × 2048
-# envs; PPO's policies, and REFORMA-shaped ones with ρ carried, "Where the attack's time goes"), the clean
-# evaluation's from "Evaluation cost". CPU: 2 cores, the tiny plan (BENCHMARKS.md, "Reproducing the paper"), where
-# compiling is nearly all of it (its overhead is counted in "compile").
-RATES = {"gpu": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
-                 "attack": 1.44e7, "attack_adapt": 9.4e6, "eval": 1.0e7,
-                 "compile": 45.0, "compile_phase2": 20.0, "eval_compile": 30.0, "phase_overhead": 25.0},
+# Rates for --dry-run's estimates before anything has run in DIR (then DIR/timings.json replaces them), per device
+# (`--estimate-for`; by default this machine's): env steps/s of all seeds together per kind of training run
+# ("herd_adapt": REFORMA's and REFORMA-n's phase 1), of the learned attack ("attack_adapt": against a policy with ρ)
+# and of a clean evaluation; seconds to compile a training phase ("compile", "compile_phase2") and one evaluation
+# program ("eval_compile": a policy shape's learned attack of one budget length, the first with its clean
+# evaluation); seconds per training phase outside compiling and training ("phase_overhead": the periodic and final
+# evaluations, checkpoints, export). BENCHMARKS.md, "Reproducing the paper", has the runs they come from:
+# - h200: one NVIDIA H200, the train stage of parity hover at 10 vmapped seeds; the attack rates from
+#   experiments/profile_attack.py at the evaluation's shape (10 policies × 3 adversaries × 2048 envs; PPO's policies,
+#   and REFORMA-shaped ones with ρ carried), the clean evaluation's from "Evaluation cost";
+# - h100: one NVIDIA H100, the train stage of parity hover at 10 seeds and the evaluate stage's first units on parity
+#   gate (the attack rate from its conditions that ran one round). Not measured there, so the H200's: "eval" and
+#   "eval_compile"; "attack_adapt" is the H200's scaled by the two GPUs' "attack" ratio;
+# - cpu: 2 cores, the tiny plan, where compiling is nearly all of it (its overhead is counted in "compile").
+# "gpu" is the H100, the GPU the issue sets the targets on.
+RATES = {"h200": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
+                  "attack": 1.44e7, "attack_adapt": 9.4e6, "eval": 1.0e7,
+                  "compile": 45.0, "compile_phase2": 20.0, "eval_compile": 30.0, "phase_overhead": 25.0},
+         "h100": {"ppo": 9.6e6, "rarl": 6.4e6, "herd": 5.6e6, "herd_adapt": 4.65e6, "phase2": 1.08e6,
+                  "attack": 1.25e7, "attack_adapt": 8.2e6, "eval": 1.0e7,
+                  "compile": 50.0, "compile_phase2": 25.0, "eval_compile": 30.0, "phase_overhead": 15.0},
          "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "herd_adapt": 2.5e4, "phase2": 1.0e4,
                  "attack": 5.0e4, "attack_adapt": 5.0e4, "eval": 5.0e4,
                  "compile": 45.0, "compile_phase2": 45.0, "eval_compile": 45.0, "phase_overhead": 0.0}}
+DEVICE_NAMES = {"h100": "one NVIDIA H100", "h200": "one NVIDIA H200", "cpu": "a 2-core CPU"}  # --estimate-for
+# The further rounds of fresh adversaries (AttackBudget.rounds: more where their spread exceeds the limit) and the
+# programs they compile (a round over another number of policies is another program), as a fraction of a learned
+# condition's one-round attack time: what they added on the first 13 learned conditions of the parity-gate
+# evaluations on the H100 (BENCHMARKS.md, "Reproducing the paper"). How many rounds a condition needs is known only
+# once it has run.
+FURTHER_ROUNDS = 0.64
+
+
+def device_of(backend: str, kind: str = "") -> str:
+    """The RATES entry for a JAX backend and device kind ('NVIDIA H200' → h200; any other GPU → h100)."""
+    return "cpu" if backend == "cpu" else "h200" if "H200" in kind.upper() else "h100"
 
 
 @dataclasses.dataclass
@@ -120,6 +138,8 @@ class Unit:
     run: Callable[[Callable[[float], None]], None]
     derived: bool = False
     prepare: Callable[[], Any] | None = None
+    compile: float = 0.0  # the part of `estimate` that is compiling: hidden behind the unit before it when compiled
+    # ahead (`expected`)
 
 
 def derived(stage: str, name: str, write: Callable[[], Any]) -> Unit:
@@ -138,7 +158,7 @@ class Context:
     tasks: tuple[str, ...]
     store: Store
     methods: tuple[str, ...]
-    backend: str  # whose RATES the estimates use: this machine's backend, or --estimate-for
+    backend: str  # whose RATES the estimates use (a DEVICE_NAMES key): this machine's, or --estimate-for
     deadline: float | None = None  # perf_counter() past which no unit starts and training stops at a chunk
     ahead: bool = True  # compile the next unit's programs while one runs (`Unit.prepare`; --ahead)
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -183,18 +203,20 @@ def twin_dir(ctx: Context, cfg: TrainConfig) -> Path | None:
 
 
 def _rates(ctx: Context) -> dict[str, float]:
-    return RATES["gpu" if ctx.backend != "cpu" else "cpu"]
+    return RATES[ctx.backend]
 
 
-def _train_estimate(ctx: Context, cfg: TrainConfig, shared: bool = False) -> float:
+def _train_estimate(ctx: Context, cfg: TrainConfig, shared: bool = False) -> tuple[float, float]:
+    """(seconds, of which compiling) of a training run; `shared`: phase 1 is its twin's."""
     r = _rates(ctx)
     rate = (r["ppo"] if not cfg.has_herd else r["rarl"] if cfg.herd_size == 1
             else r["herd_adapt"] if cfg.has_adaptation else r["herd"])
     steps = cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter * cfg.seeds
-    t = 0.0 if shared else steps / rate + r["compile"] + r["phase_overhead"]
+    t, c = (0.0, 0.0) if shared else (steps / rate + r["phase_overhead"], r["compile"])
     if cfg.has_adaptation:
-        t += cfg.adapt_iters * cfg.steps_per_iter * cfg.seeds / r["phase2"] + r["compile_phase2"] + r["phase_overhead"]
-    return t
+        t += cfg.adapt_iters * cfg.steps_per_iter * cfg.seeds / r["phase2"] + r["phase_overhead"]
+        c += r["compile_phase2"]
+    return t + c, c
 
 
 def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train", twin: Path | None = None) -> Unit:
@@ -221,8 +243,8 @@ def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train", twin: Path 
         in_phase2 = twin is not None or checkpoint.latest_step(RunDir(d).phase("phase2").checkpoints) is not None
         train.precompile(cfg, phase1=not in_phase2)
 
-    return Unit(stage, label, _train_estimate(ctx, cfg, shared=twin is not None), lambda: _finished(d), run,
-                prepare=prepare)
+    t, c = _train_estimate(ctx, cfg, shared=twin is not None)
+    return Unit(stage, label, t, lambda: _finished(d), run, prepare=prepare, compile=c)
 
 
 def run_of(ctx: Context, controller: str, task: str, method: str) -> tuple[TrainConfig, Path]:
@@ -242,13 +264,14 @@ def fig3_methods() -> tuple[str, ...]:
 
 # --- evaluation units ----------------------------------------------------------------------------------------------
 def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, float]], fixed: tuple[str, ...],
-                   d: Path | None = None) -> float:
-    """Run time of the conditions, plus compiling their programs the first time the plan meets them: one learned
+                   d: Path | None = None) -> tuple[float, float]:
+    """(seconds, of which compiling): the conditions' run time, plus compiling their programs the first time the plan
+    meets them: one learned
     attack per policy shape and budget length (`AttackBudget.at`: 40, 220 and 400 iterations are three programs),
     the clean evaluation with the first; later runs of that shape reuse them (evaluate.evaluation_env).
-    A learned condition counts one round of adversaries at its α's budget (`AttackBudget.at`); a further round,
-    where their spread calls for it, is not foreseen. A condition that an earlier unit of the plan evaluates on the
-    same run `d` (Fig. 3's α that are Table II's) is one unit of the store: counted once."""
+    A learned condition counts one round of adversaries at its α's budget (`AttackBudget.at`) and, where the budget
+    allows further rounds, FURTHER_ROUNDS of that on average. A condition that an earlier unit of the plan evaluates
+    on the same run `d` (Fig. 3's α that are Table II's) is one unit of the store: counted once."""
     r = _rates(ctx)
     b = ctx.preset.budget
     shape = (cfg.task, cfg.controller, cfg.spec.adaptation, cfg.seeds)
@@ -262,7 +285,9 @@ def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, floa
     clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
     attack_steps = sum(b.at(alpha).env_steps for alpha in new_learned) * b.seeds * cfg.seeds
     rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
-    return len(new_fixed) * clean + attack_steps / rate + r["eval_compile"] * new_programs
+    further = 1.0 + (FURTHER_ROUNDS if b.rounds > 1 else 0.0)
+    c = r["eval_compile"] * new_programs
+    return len(new_fixed) * clean + attack_steps / rate * further + c, c
 
 
 def _fig4_estimate(ctx: Context, cfg: TrainConfig) -> float:
@@ -317,8 +342,8 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
             c, policies = evaluate.load_run(d)
             evaluate.prepare_evaluation(c.task_config(), policies, **_eval_kw(ctx, fixed, learned))
 
-    return Unit(stage, label, _eval_estimate(ctx, cfg, learned, fixed, d),
-                lambda: _conditions_done(ctx, d, fixed, learned), run, prepare=prepare)
+    t, c = _eval_estimate(ctx, cfg, learned, fixed, d)
+    return Unit(stage, label, t, lambda: _conditions_done(ctx, d, fixed, learned), run, prepare=prepare, compile=c)
 
 
 def suite_conditions() -> tuple[tuple[str, ...], list[tuple[str, float]]]:
@@ -557,6 +582,22 @@ def _left(times: dict[str, float], stage: str, u: Unit) -> float:
     return times[key] if key in times else max(u.estimate - times.get(key + ":partial", 0.0), 0.0)
 
 
+def expected(ctx: Context, times: dict[str, float], stage: str, pending: list[Unit]) -> dict[str, float]:
+    """Each pending unit's expected seconds (`_left`), in the order they run: with `ctx.ahead`, a unit compiled while
+    the one before it runs (`execute`) counts only the part of its compile that outlasts that unit's run."""
+    out: dict[str, float] = {}
+    before = 0.0  # the run time (compile excluded) of the unit before, which hides the next one's compile
+    for u in pending:
+        t, compile_s = _left(times, stage, u), 0.0 if f"{stage}/{u.name}" in times else u.compile
+        if ctx.ahead and u.prepare is not None:
+            hidden = min(compile_s, before)
+            t, compile_s = t - hidden, compile_s - hidden
+        out[u.name] = t
+        if not u.derived:
+            before = max(t - compile_s, 0.0)
+    return out
+
+
 class _Ahead:
     """The next unit's programs, compiled in a thread while the current unit runs (`Unit.prepare`): the device
     trains one run while the host compiles the next. A unit waits for its own before it starts, so nothing is
@@ -607,7 +648,7 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
     for stage in dict.fromkeys(u.stage for u in units):
         todo = [u for u in units if u.stage == stage]
         pending = [u for u in todo if not u.done()]
-        est = {u.name: _left(times, stage, u) for u in pending}
+        est = expected(ctx, times, stage, pending)
         bar = tqdm(total=max(sum(est.values()), 1e-9), disable=not progress, desc=f"{stage} ({len(pending)}/"
                    f"{len(todo)} to do)", unit="s", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} est. s "
                    "[{elapsed}<{remaining}]")
@@ -646,15 +687,16 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
 def dry_run(ctx: Context, units: list[Unit]) -> str:
     times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
     lines = [f"plan: preset {ctx.preset.name}, controllers {', '.join(ctx.controllers)}, tasks "
-             f"{', '.join(ctx.tasks)}, out {ctx.out} (estimated device seconds; 'measured' where DIR/timings.json "
-             "has the unit)", "", "| stage | units | to do | estimated s | of which measured |",
+             f"{', '.join(ctx.tasks)}, out {ctx.out} (estimated device seconds on {DEVICE_NAMES[ctx.backend]}"
+             f"{', each unit compiled while the one before runs' if ctx.ahead else ''}; 'measured' where "
+             "DIR/timings.json has the unit)", "", "| stage | units | to do | estimated s | of which measured |",
              "|---|---|---|---|---|"]
     total = 0.0
     for stage in dict.fromkeys(u.stage for u in units):
         todo = [u for u in units if u.stage == stage]
         pending = [u for u in todo if not u.done()]
         measured = [u for u in pending if f"{stage}/{u.name}" in times]
-        est = sum(_left(times, stage, u) for u in pending)
+        est = sum(expected(ctx, times, stage, pending).values())
         total += est
         lines.append(f"| {stage} | {len(todo)} | {len(pending)} | {est:.0f} | {len(measured)} |")
     lines.append(f"| all | {len(units)} | | {total:.0f} ({total / 60:.1f} min) | |")
@@ -691,9 +733,9 @@ def main(argv: list[str] | None = None) -> int:
                          "and 4 always use the methods with an adaptation module)")
     ap.add_argument("--only", default=None, help=f"stages or artifacts, e.g. table2,fig3 ({', '.join(ONLY)})")
     ap.add_argument("--dry-run", action="store_true", help="print the plan with estimated device time; run nothing")
-    ap.add_argument("--estimate-for", choices=("gpu", "cpu"), default=None,
+    ap.add_argument("--estimate-for", choices=("gpu", "h100", "h200", "cpu"), default=None,
                     help="the device the plan is for: its measured rates and, with --preset auto, its preset "
-                         "(default: this machine's backend), e.g. a GPU run's --dry-run on a laptop")
+                         "(default: this machine's; gpu: an H100), e.g. a GPU run's --dry-run on a laptop")
     ap.add_argument("--time-limit", type=float, default=None, metavar="S",
                     help="stop cleanly after S seconds (a job's limit); the same command continues")
     ap.add_argument("--no-cache", action="store_true", help="no persistent XLA compilation cache")
@@ -706,7 +748,8 @@ def main(argv: list[str] | None = None) -> int:
         import jax
 
         backend = jax.default_backend()
-        device = args.estimate_for or backend  # the device the plan is for
+        here = device_of(backend, jax.devices()[0].device_kind)
+        device = {"gpu": "h100"}.get(args.estimate_for, args.estimate_for) or here  # the device the plan is for
         name = ("tiny" if device == "cpu" else "gpu") if args.preset == "auto" else args.preset
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; valid: auto, {', '.join(PRESETS)}")
@@ -747,11 +790,12 @@ def main(argv: list[str] | None = None) -> int:
     ctx = Context(out=out, preset=preset, controllers=controllers, tasks=only_tasks or TASKS,
                   store=Store(out / "store"), methods=chosen, backend=device,
                   deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit,
-                  ahead=args.ahead == "on" or (args.ahead == "auto" and backend != "cpu"))
+                  ahead=args.ahead == "on" or (args.ahead == "auto" and device != "cpu"))
     units = plan(ctx, stages)
-    print(dry_run(ctx, units), flush=True)
+    print(dry_run(ctx, units), flush=True)  # for the device the plan is for: with its --ahead
     if args.dry_run:
         return 0
+    ctx.ahead = args.ahead == "on" or (args.ahead == "auto" and backend != "cpu")  # what runs here
     previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     t0 = time.perf_counter()
     try:

@@ -108,17 +108,22 @@ def test_bad_input_names_itself(tmp_path, capsys, argv, message):
 
 
 def test_a_dry_run_plans_for_another_device(tmp_path, capsys):
-    """`--estimate-for gpu` on a CPU: the GPU preset (what --preset auto picks on a GPU) with the GPU's measured
-    rates, far below the CPU's estimate of the same plan."""
+    """`--estimate-for gpu` on a CPU: the GPU preset (what --preset auto picks on a GPU) with the H100's measured
+    rates, far below the CPU's estimate of the same plan; compiles hidden behind the unit before (`--ahead`)."""
     def total(*extra):
         argv = ["--out", str(tmp_path), "--dry-run", "--only", "table2", "--controllers", "parity", *extra]
         assert reproduce.main(argv) == 0
         out = capsys.readouterr().out
         return out, float(re.search(r"\| all \| \d+ \| \| (\d+) \(", out).group(1))
     out, gpu = total("--estimate-for", "gpu")
-    assert out.startswith("plan: preset gpu")
+    assert out.startswith("plan: preset gpu") and "on one NVIDIA H100, each unit compiled while" in out
     _, cpu = total("--estimate-for", "cpu", "--preset", "gpu")
     assert 0 < gpu < cpu / 10
+    # each GPU its own measured rates (the H200's are faster); with --ahead off every compile counts in full
+    out, h200 = total("--estimate-for", "h200")
+    assert "on one NVIDIA H200" in out and h200 < gpu
+    out, serial = total("--estimate-for", "gpu", "--ahead", "off")
+    assert "compiled while" not in out and serial > gpu
     assert not (tmp_path / "runs").exists()
 
 
@@ -161,6 +166,24 @@ def test_a_unit_stopped_part_way_counts_its_time_when_it_finishes(tmp_path):
     times = json.loads((tmp_path / "timings.json").read_text())
     assert res["computed"] == ["evaluate/u"] and set(times) == {"evaluate/u"}
     assert times["evaluate/u"] >= first["evaluate/u:partial"] + 0.1  # both runs
+
+
+def test_an_estimate_counts_a_compile_ahead_only_where_it_outlasts_the_unit_before(tmp_path):
+    """`expected`: with the compile ahead, a unit's compile is hidden up to the run time (compile excluded) of the
+    unit before it; a measured unit counts its measured time; a derived unit between them changes nothing."""
+    from reforma_jax.store import Store
+
+    def unit(name, estimate, compile_s, derived=False):
+        return reproduce.Unit("train", name, estimate, lambda: False, lambda _p: None, derived=derived,
+                              prepare=None if derived else (lambda: None), compile=compile_s)
+
+    units = [unit("a", 100.0, 40.0), unit("b", 50.0, 40.0), unit("t", 0.0, 0.0, derived=True), unit("c", 30.0, 20.0)]
+    ctx = reproduce.Context(out=tmp_path, preset=reproduce.PRESETS["tiny"], controllers=("parity",), tasks=("hover",),
+                            store=Store(tmp_path / "store"), methods=("ppo",), backend="h100", ahead=True)
+    assert reproduce.expected(ctx, {}, "train", units) == {"a": 100.0, "b": 10.0, "t": 0.0, "c": 20.0}
+    assert reproduce.expected(ctx, {"train/b": 70.0}, "train", units) == {"a": 100.0, "b": 70.0, "t": 0.0, "c": 10.0}
+    ctx.ahead = False
+    assert reproduce.expected(ctx, {}, "train", units) == {"a": 100.0, "b": 50.0, "t": 0.0, "c": 30.0}
 
 
 def test_the_next_unit_compiles_while_one_runs(tmp_path, capsys):

@@ -3,6 +3,7 @@ tests across seeds, and the table files (markdown, JSON, PNG) that `reproduce` w
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from itertools import combinations
 from pathlib import Path
 from typing import Any
@@ -96,24 +97,41 @@ def _per_seed(run: dict[str, Any], name: str) -> np.ndarray | None:
     return None
 
 
-def primary_family(runs: list[dict[str, Any]], category: str = "learned") -> list[dict[str, Any]]:
-    """REFORMA vs each of PPO, RARL, ROLAH and ROLAH-DR on `category` (DESIGN §8, declared before reading): Welch's
-    t-test across seeds, Holm-corrected over the comparisons present."""
+def _welch_family(runs: list[dict[str, Any]], value: Callable[[dict[str, Any]], np.ndarray | None],
+                  label: str) -> list[dict[str, Any]]:
+    """REFORMA vs each of PRIMARY_OTHERS on a per-seed `value`: Welch's t-test, Holm-corrected over those present."""
     from scipy import stats
 
     by = {r["method"]: r for r in runs}
-    if PRIMARY_METHOD not in by or _per_seed(by[PRIMARY_METHOD], category) is None:
+    x = value(by[PRIMARY_METHOD]) if PRIMARY_METHOD in by else None
+    if x is None:
         return []
-    x = _per_seed(by[PRIMARY_METHOD], category)
     rows = []
-    for b in (m for m in PRIMARY_OTHERS if m in by and _per_seed(by[m], category) is not None):
-        y = _per_seed(by[b], category)
-        rows.append({"a": PRIMARY_METHOD, "b": b, "category": category, "mean_a": float(x.mean()),
+    for b in (m for m in PRIMARY_OTHERS if m in by and value(by[m]) is not None):
+        y = value(by[b])
+        rows.append({"a": PRIMARY_METHOD, "b": b, "category": label, "mean_a": float(x.mean()),
                      "mean_b": float(y.mean()), "diff": float(x.mean() - y.mean()), "seeds": [len(x), len(y)],
                      "welch_p": float(stats.ttest_ind(x, y, equal_var=False).pvalue)})
     for r, h in zip(rows, holm([r["welch_p"] for r in rows]), strict=True):
         r["holm_p"] = h
     return rows
+
+
+def primary_family(runs: list[dict[str, Any]], category: str = "learned") -> list[dict[str, Any]]:
+    """REFORMA vs each of PPO, RARL, ROLAH and ROLAH-DR on `category` (DESIGN §8, declared before reading): Welch's
+    t-test across seeds, Holm-corrected over the comparisons present."""
+    return _welch_family(runs, lambda r: _per_seed(r, category), category)
+
+
+def _drop(run: dict[str, Any], category: str) -> np.ndarray | None:
+    none, att = _per_seed(run, "none"), _per_seed(run, category)
+    return None if none is None or att is None else none - att
+
+
+def drop_family(runs: list[dict[str, Any]], category: str = "learned") -> list[dict[str, Any]]:
+    """The same family on the drop from the undisturbed return (none − `category`, seed by seed): a method that only
+    keeps a higher nominal return drops as far as the others; a more robust one drops less."""
+    return _welch_family(runs, lambda r: _drop(r, category), f"none − {category}")
 
 
 def paired_ablation(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -161,19 +179,91 @@ def alpha_drops(runs: list[dict[str, Any]], learned_alphas: dict[str, float]) ->
 
 def statistics(res: dict[str, Any]) -> dict[str, Any]:
     """Every test of a Tables II–III result: the primary family, the paired ablation, per-α drops, every pair."""
-    return {"primary": primary_family(res["runs"]), "paired": paired_ablation(res["runs"]),
-            "alpha_drops": alpha_drops(res["runs"], res["learned_alphas"]), "pairs": significance(res["runs"])}
+    st = {"primary": primary_family(res["runs"]), "nominal": primary_family(res["runs"], "none"),
+          "drop": drop_family(res["runs"]), "paired": paired_ablation(res["runs"]),
+          "alpha_drops": alpha_drops(res["runs"], res["learned_alphas"]), "pairs": significance(res["runs"])}
+    return {**st, "answers": answers(st)}
+
+
+# --- the three questions of the rerun, read off the tests above by fixed rules (DESIGN §8) --------------------------
+LEVEL = 0.05  # on Holm-corrected p within a family, on the paired p for the single declared ablation
+
+
+def _p(x: float | None) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{x:.2g}"
+
+
+def _robustness(b: str, lvl: dict, nom: dict | None, drp: dict | None) -> tuple[str, str]:
+    """(verdict, sentence) for REFORMA against `b`: under attack (learned), undisturbed (none), and the drop."""
+    said = (f"under attack {lvl['mean_a']:.3f} vs {lvl['mean_b']:.3f} ({lvl['diff']:+.3f}, Holm p = "
+            f"{_p(lvl['holm_p'])})")
+    if nom is not None:
+        said += f"; undisturbed {nom['diff']:+.3f} (Holm p = {_p(nom['holm_p'])})"
+    if drp is not None:
+        said += f"; drop from undisturbed {drp['mean_a']:.3f} vs {drp['mean_b']:.3f} (Holm p = {_p(drp['holm_p'])})"
+    smaller = drp is not None and drp["holm_p"] < LEVEL and drp["diff"] < 0
+    larger = drp is not None and drp["holm_p"] < LEVEL and drp["diff"] > 0
+    if lvl["holm_p"] >= LEVEL:
+        verdict = "no significant difference under attack"
+    elif lvl["diff"] > 0:
+        verdict = ("more robust: higher under attack and a smaller drop" if smaller else
+                   "higher under attack, though it drops more: the lead is nominal return" if larger else
+                   "higher under attack, with no significant difference in the drop: the lead is not shown to be "
+                   "more than its nominal return")
+    else:
+        verdict = "lower under attack" + (", with a larger drop" if larger else "")
+    return verdict, said
+
+
+def answers(st: dict[str, Any]) -> list[dict[str, Any]]:
+    """The three questions (issue: is REFORMA more robust or does it only keep nominal return; does the latent help,
+    REFORMA vs ROLAH-DR; does ā in ρ help, REFORMA vs REFORMA-n), each answered from the tests of `statistics` by
+    fixed rules at LEVEL: a difference is claimed only where its corrected test is below it."""
+    by = {k: {r["b"]: r for r in st.get(k, [])} for k in ("primary", "nominal", "drop")}
+    out = []
+    rows = [(b, *_robustness(b, lvl, by["nominal"].get(b), by["drop"].get(b))) for b, lvl in by["primary"].items()]
+    out.append({"question": "Is REFORMA more robust, or does it only keep nominal return?",
+                "per_method": [{"b": b, "verdict": v, "evidence": e} for b, v, e in rows if b != "rolah-dr"]})
+    out.append({"question": "Does the latent help (REFORMA vs ROLAH-DR: the same herd and α ~ U[0, 1.2 α_train], "
+                            "π(s, ā_{t−1}) without μ and ρ)?",
+                "per_method": [{"b": b, "verdict": v, "evidence": e} for b, v, e in rows if b == "rolah-dr"]})
+    paired = next((r for r in st.get("paired", []) if r["category"] == "learned"), None)
+    if paired is not None:
+        sig = np.isfinite(paired["paired_p"]) and paired["paired_p"] < LEVEL
+        verdict = (("REFORMA higher" if paired["diff"] > 0 else "REFORMA-n higher") if sig
+                   else "no significant difference")
+        evidence = (f"learned {paired['mean_a']:.3f} vs {paired['mean_b']:.3f}, paired difference "
+                    f"{paired['diff']:+.3f} ± {paired['diff_std']:.3f} over {paired['seeds']} seeds (paired p = "
+                    f"{_p(paired['paired_p'])}); both start phase 2 from the same phase 1 (program and seeds)")
+        out.append({"question": "Does ā in ρ help (REFORMA vs REFORMA-n)?",
+                    "per_method": [{"b": "reforma-n", "verdict": verdict, "evidence": evidence}]})
+    return out
+
+
+def answers_md(ans: list[dict[str, Any]]) -> str:
+    lines = [f"**The three questions**, read by fixed rules: a difference is claimed only where its test (Holm-"
+             f"corrected within the primary family; paired for REFORMA vs REFORMA-n) is below {LEVEL}.", ""]
+    for a in ans:
+        lines.append(f"- *{a['question']}*")
+        lines += [f"  - vs {r['b']}: **{r['verdict']}** — {r['evidence']}" for r in a["per_method"]]
+    return "\n".join(lines) + "\n"
 
 
 def statistics_md(st: dict[str, Any]) -> str:
-    def p(x: float) -> str:
-        return "–" if x is None or not np.isfinite(x) else f"{x:.2g}"
-
-    lines = ["**Primary family** (declared before reading, DESIGN §8): REFORMA vs each of PPO, RARL, ROLAH and "
-             "ROLAH-DR on the learned category; Welch's t-test across seeds, Holm-corrected over the family.", "",
-             "| a | b | mean a | mean b | a − b | Welch p | Holm p |", "|---|---|---|---|---|---|---|"]
+    p = _p
+    lines = [answers_md(st["answers"])] if st.get("answers") else []
+    lines += ["**Primary family** (declared before reading, DESIGN §8): REFORMA vs each of PPO, RARL, ROLAH and "
+              "ROLAH-DR on the learned category; Welch's t-test across seeds, Holm-corrected over the family.", "",
+              "| a | b | mean a | mean b | a − b | Welch p | Holm p |", "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['a']} | {r['b']} | {r['mean_a']:.3f} | {r['mean_b']:.3f} | {r['diff']:+.3f} | "
               f"{p(r['welch_p'])} | {p(r['holm_p'])} |" for r in st["primary"]]
+    for key, what in (("nominal", "the undisturbed return (none)"),
+                      ("drop", "the drop from the undisturbed return, none − learned, seed by seed")):
+        if st.get(key):
+            lines += ["", f"The same family on {what}:", "", "| a | b | mean a | mean b | a − b | Welch p | Holm p |",
+                      "|---|---|---|---|---|---|---|"]
+            lines += [f"| {r['a']} | {r['b']} | {r['mean_a']:.3f} | {r['mean_b']:.3f} | {r['diff']:+.3f} | "
+                      f"{p(r['welch_p'])} | {p(r['holm_p'])} |" for r in st[key]]
     if st["paired"]:
         lines += ["", "**REFORMA vs REFORMA-n** (paired t-test over seeds: seed i of both shares its phase 1, the "
                   "same seeds and program, so the pair differs only in ρ's input):", "",

@@ -55,3 +55,33 @@ def test_primary_family_paired_ablation_and_drops():
     assert set(drops) == {"reforma", "reforma-n"} and drops["reforma"]["drop"] == pytest.approx(0.2)
     md = paper.statistics_md(paper.statistics({"runs": runs, "learned_alphas": {"learned1x": 0.4}}))
     assert "Holm-corrected" in md and "paired t-test" in md and "| reforma | learned1x | 0.4 |" in md
+
+
+def test_the_three_questions_are_read_by_fixed_rules():
+    """paper.answers: a lead under attack that is only the undisturbed lead (the same drop) is not called robustness;
+    a smaller drop is; a difference within the noise is none; REFORMA vs REFORMA-n is read off the paired test."""
+    rng = np.random.default_rng(1)
+
+    def run(method, none, learned):
+        return _run(method, none=none + rng.normal(0, 0.01, 10), learned=learned + rng.normal(0, 0.01, 10))
+
+    ref = _run("reforma", none=np.full(10, 0.9) + rng.normal(0, 0.01, 10), learned=np.full(10, 0.6))
+    ref["categories"]["learned"]["per_seed"] = list(np.asarray(ref["conditions"]["none"]["per_seed"]) - 0.3)
+    n = np.asarray(ref["categories"]["learned"]["per_seed"]) - 0.01 + rng.normal(0, 0.002, 10)  # 0.01 below, paired
+    runs = [ref, _run("reforma-n", none=np.asarray(ref["conditions"]["none"]["per_seed"]), learned=n),
+            run("ppo", 0.8, 0.5),  # 0.1 lower undisturbed and under attack: the same drop
+            run("rarl", 0.9, 0.4),  # the same undisturbed return, a larger drop
+            run("rolah", 0.9, 0.6),  # the same everywhere
+            run("rolah-dr", 0.95, 0.7)]  # better under attack than REFORMA
+    st = paper.statistics({"runs": runs, "learned_alphas": {}})
+    q1, q2, q3 = st["answers"]
+    verdict = {r["b"]: r["verdict"] for r in q1["per_method"]}
+    assert verdict["ppo"].startswith("higher under attack, with no significant difference in the drop")
+    assert verdict["rarl"].startswith("more robust")
+    assert verdict["rolah"] == "no significant difference under attack"
+    assert [r["verdict"] for r in q2["per_method"]] == ["lower under attack, with a larger drop"]  # 0.3 vs 0.25
+    assert q3["per_method"][0]["verdict"] == "REFORMA higher" and "same phase 1" in q3["per_method"][0]["evidence"]
+    drop = {r["b"]: r for r in st["drop"]}
+    assert drop["rarl"]["diff"] == pytest.approx(-0.2, abs=0.02) and drop["rarl"]["holm_p"] < paper.LEVEL
+    md = paper.statistics_md(st)
+    assert "The three questions" in md and "none − learned" in md and "**more robust" in md

@@ -99,7 +99,7 @@ PRESETS = {
 #   gate (the attack rate from its conditions that ran one round). Not measured there, so the H200's: "eval" and
 #   "eval_compile"; "attack_adapt" is the H200's scaled by the two GPUs' "attack" ratio;
 # - cpu: 2 cores, the tiny plan, where compiling is nearly all of it (its overhead is counted in "compile").
-# "gpu" is the H100, the GPU the issue sets the targets on.
+# --estimate-for gpu is the H100, the GPU the reproduction's time targets are set on.
 RATES = {"h200": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
                   "attack": 1.44e7, "attack_adapt": 9.4e6, "eval": 1.0e7,
                   "compile": 45.0, "compile_phase2": 20.0, "eval_compile": 30.0, "phase_overhead": 25.0},
@@ -138,8 +138,7 @@ class Unit:
     run: Callable[[Callable[[float], None]], None]
     derived: bool = False
     prepare: Callable[[], Any] | None = None
-    compile: float = 0.0  # the part of `estimate` that is compiling: hidden behind the unit before it when compiled
-    # ahead (`expected`)
+    compile: float = 0.0  # the part of `estimate` that is compiling (`expected` hides it behind the unit before)
 
 
 def derived(stage: str, name: str, write: Callable[[], Any]) -> Unit:
@@ -266,9 +265,9 @@ def fig3_methods() -> tuple[str, ...]:
 def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, float]], fixed: tuple[str, ...],
                    d: Path | None = None) -> tuple[float, float]:
     """(seconds, of which compiling): the conditions' run time, plus compiling their programs the first time the plan
-    meets them: one learned
-    attack per policy shape and budget length (`AttackBudget.at`: 40, 220 and 400 iterations are three programs),
-    the clean evaluation with the first; later runs of that shape reuse them (evaluate.evaluation_env).
+    meets them: one learned attack per policy shape and budget length (`AttackBudget.at`: 40, 220 and 400
+    iterations are three programs), the clean evaluation with the first; later runs of that shape reuse them
+    (evaluate.evaluation_env).
     A learned condition counts one round of adversaries at its α's budget (`AttackBudget.at`) and, where the budget
     allows further rounds, FURTHER_ROUNDS of that on average. A condition that an earlier unit of the plan evaluates
     on the same run `d` (Fig. 3's α that are Table II's) is one unit of the store: counted once."""

@@ -193,6 +193,11 @@ def _p(x: float | None) -> str:
     return "–" if x is None or not np.isfinite(x) else f"{x:.2g}"
 
 
+def _below(p: float | None) -> bool:
+    """A test's p below LEVEL (an undefined p, e.g. of identical seeds, is not)."""
+    return p is not None and bool(np.isfinite(p)) and p < LEVEL
+
+
 def _robustness(b: str, lvl: dict, nom: dict | None, drp: dict | None) -> tuple[str, str]:
     """(verdict, sentence) for REFORMA against `b`: under attack (learned), undisturbed (none), and the drop."""
     said = (f"under attack {lvl['mean_a']:.3f} vs {lvl['mean_b']:.3f} ({lvl['diff']:+.3f}, Holm p = "
@@ -201,9 +206,9 @@ def _robustness(b: str, lvl: dict, nom: dict | None, drp: dict | None) -> tuple[
         said += f"; undisturbed {nom['diff']:+.3f} (Holm p = {_p(nom['holm_p'])})"
     if drp is not None:
         said += f"; drop from undisturbed {drp['mean_a']:.3f} vs {drp['mean_b']:.3f} (Holm p = {_p(drp['holm_p'])})"
-    smaller = drp is not None and drp["holm_p"] < LEVEL and drp["diff"] < 0
-    larger = drp is not None and drp["holm_p"] < LEVEL and drp["diff"] > 0
-    if lvl["holm_p"] >= LEVEL:
+    smaller = drp is not None and _below(drp["holm_p"]) and drp["diff"] < 0
+    larger = drp is not None and _below(drp["holm_p"]) and drp["diff"] > 0
+    if not _below(lvl["holm_p"]):
         verdict = "no significant difference under attack"
     elif lvl["diff"] > 0:
         verdict = ("more robust: higher under attack and a smaller drop" if smaller else
@@ -229,15 +234,14 @@ def answers(st: dict[str, Any]) -> list[dict[str, Any]]:
                 "per_method": [{"b": b, "verdict": v, "evidence": e} for b, v, e in rows if b == "rolah-dr"]})
     paired = next((r for r in st.get("paired", []) if r["category"] == "learned"), None)
     if paired is not None:
-        sig = np.isfinite(paired["paired_p"]) and paired["paired_p"] < LEVEL
-        verdict = (("REFORMA higher" if paired["diff"] > 0 else "REFORMA-n higher") if sig
+        verdict = (("REFORMA higher" if paired["diff"] > 0 else "REFORMA-n higher") if _below(paired["paired_p"])
                    else "no significant difference")
         evidence = (f"learned {paired['mean_a']:.3f} vs {paired['mean_b']:.3f}, paired difference "
                     f"{paired['diff']:+.3f} ± {paired['diff_std']:.3f} over {paired['seeds']} seeds (paired p = "
                     f"{_p(paired['paired_p'])}); both start phase 2 from the same phase 1 (program and seeds)")
         out.append({"question": "Does ā in ρ help (REFORMA vs REFORMA-n)?",
                     "per_method": [{"b": "reforma-n", "verdict": verdict, "evidence": evidence}]})
-    return out
+    return [a for a in out if a["per_method"]]  # a table without the methods a question needs leaves it out
 
 
 def answers_md(ans: list[dict[str, Any]]) -> str:

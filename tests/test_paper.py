@@ -85,3 +85,7 @@ def test_the_three_questions_are_read_by_fixed_rules():
     assert drop["rarl"]["diff"] == pytest.approx(-0.2, abs=0.02) and drop["rarl"]["holm_p"] < paper.LEVEL
     md = paper.statistics_md(st)
     assert "The three questions" in md and "none − learned" in md and "**more robust" in md
+    assert paper.statistics({"runs": runs[2:], "learned_alphas": {}})["answers"] == []  # no REFORMA: no question
+    same = [_run(m, none=[0.5, 0.5], learned=[0.4, 0.4]) for m in ("reforma", "ppo")]  # no spread: p undefined
+    (q,) = paper.statistics({"runs": same, "learned_alphas": {}})["answers"]
+    assert q["per_method"][0]["verdict"] == "no significant difference under attack"

@@ -198,8 +198,9 @@ def _below(p: float | None) -> bool:
     return p is not None and bool(np.isfinite(p)) and p < LEVEL
 
 
-def _robustness(b: str, lvl: dict, nom: dict | None, drp: dict | None) -> tuple[str, str]:
-    """(verdict, sentence) for REFORMA against `b`: under attack (learned), undisturbed (none), and the drop."""
+def _robustness(lvl: dict, nom: dict | None, drp: dict | None) -> tuple[str, str]:
+    """(verdict, sentence) for REFORMA against one baseline: its rows of the primary (learned), nominal (none) and
+    drop families."""
     said = (f"under attack {lvl['mean_a']:.3f} vs {lvl['mean_b']:.3f} ({lvl['diff']:+.3f}, Holm p = "
             f"{_p(lvl['holm_p'])})")
     if nom is not None:
@@ -226,7 +227,7 @@ def answers(st: dict[str, Any]) -> list[dict[str, Any]]:
     fixed rules at LEVEL: a difference is claimed only where its corrected test is below it."""
     by = {k: {r["b"]: r for r in st.get(k, [])} for k in ("primary", "nominal", "drop")}
     out = []
-    rows = [(b, *_robustness(b, lvl, by["nominal"].get(b), by["drop"].get(b))) for b, lvl in by["primary"].items()]
+    rows = [(b, *_robustness(lvl, by["nominal"].get(b), by["drop"].get(b))) for b, lvl in by["primary"].items()]
     out.append({"question": "Is REFORMA more robust, or does it only keep nominal return?",
                 "per_method": [{"b": b, "verdict": v, "evidence": e} for b, v, e in rows if b != "rolah-dr"]})
     out.append({"question": "Does the latent help (REFORMA vs ROLAH-DR: the same herd and α ~ U[0, 1.2 α_train], "
@@ -255,19 +256,20 @@ def answers_md(ans: list[dict[str, Any]]) -> str:
 
 def statistics_md(st: dict[str, Any]) -> str:
     p = _p
+
+    def family(rows: list[dict[str, Any]]) -> list[str]:
+        return ["| a | b | mean a | mean b | a − b | Welch p | Holm p |", "|---|---|---|---|---|---|---|"] + [
+            f"| {r['a']} | {r['b']} | {r['mean_a']:.3f} | {r['mean_b']:.3f} | {r['diff']:+.3f} | {p(r['welch_p'])} | "
+            f"{p(r['holm_p'])} |" for r in rows]
+
     lines = [answers_md(st["answers"])] if st.get("answers") else []
     lines += ["**Primary family** (declared before reading, DESIGN §8): REFORMA vs each of PPO, RARL, ROLAH and "
               "ROLAH-DR on the learned category; Welch's t-test across seeds, Holm-corrected over the family.", "",
-              "| a | b | mean a | mean b | a − b | Welch p | Holm p |", "|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['a']} | {r['b']} | {r['mean_a']:.3f} | {r['mean_b']:.3f} | {r['diff']:+.3f} | "
-              f"{p(r['welch_p'])} | {p(r['holm_p'])} |" for r in st["primary"]]
+              *family(st["primary"])]
     for key, what in (("nominal", "the undisturbed return (none)"),
                       ("drop", "the drop from the undisturbed return, none − learned, seed by seed")):
         if st.get(key):
-            lines += ["", f"The same family on {what}:", "", "| a | b | mean a | mean b | a − b | Welch p | Holm p |",
-                      "|---|---|---|---|---|---|---|"]
-            lines += [f"| {r['a']} | {r['b']} | {r['mean_a']:.3f} | {r['mean_b']:.3f} | {r['diff']:+.3f} | "
-                      f"{p(r['welch_p'])} | {p(r['holm_p'])} |" for r in st[key]]
+            lines += ["", f"The same family on {what}:", "", *family(st[key])]
     if st["paired"]:
         lines += ["", "**REFORMA vs REFORMA-n** (paired t-test over seeds: seed i of both shares its phase 1, the "
                   "same seeds and program, so the pair differs only in ρ's input):", "",

@@ -782,6 +782,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     out = Path(args.out)
+
+    def ahead_on(dev: str) -> bool:  # --ahead auto: on where a GPU runs the units
+        return args.ahead == "on" or (args.ahead == "auto" and dev != "cpu")
+
     if not args.no_cache:
         from reforma_jax.xla_cache import enable
 
@@ -789,12 +793,12 @@ def main(argv: list[str] | None = None) -> int:
     ctx = Context(out=out, preset=preset, controllers=controllers, tasks=only_tasks or TASKS,
                   store=Store(out / "store"), methods=chosen, backend=device,
                   deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit,
-                  ahead=args.ahead == "on" or (args.ahead == "auto" and device != "cpu"))
+                  ahead=ahead_on(device))
     units = plan(ctx, stages)
-    print(dry_run(ctx, units), flush=True)  # for the device the plan is for: with its --ahead
+    print(dry_run(ctx, units), flush=True)  # for the device the plan is for, with its compile ahead
     if args.dry_run:
         return 0
-    ctx.ahead = args.ahead == "on" or (args.ahead == "auto" and backend != "cpu")  # what runs here
+    ctx.ahead = ahead_on(backend)  # what runs here
     previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     t0 = time.perf_counter()
     try:

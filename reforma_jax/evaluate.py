@@ -157,6 +157,31 @@ def prepare_evaluation(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes
         attack.compile_ahead(env, policies, alpha, budget, keys, selection_keys(seed, budget))
 
 
+def prepare_further_rounds(task_cfg: tasks.TaskConfig, policies: Policy, wanted: Callable[[], bool], *,
+                           episodes: int = 1024, seed: int = 12345, fixed: tuple[str, ...] = FIXED,
+                           learned: list[tuple[str, float]] | None = None, budget: AttackBudget = DEFAULT_BUDGET,
+                           sizes: tuple[int, ...] = (1, 2)) -> None:
+    """Compile, one program at a time while `wanted()` holds, the attack rounds `evaluate_policies` may run after the
+    first: a round against the policies whose adversaries still spread (`attack.learned_attack`) is a new shape per
+    number of policies, compiled where it is needed otherwise. `sizes`: the numbers of policies to compile for (a few
+    of the S; the measured further rounds were against 1–3), for each budget shape of `learned` with more than one
+    round. Like `prepare_evaluation`, nothing without a persistent compilation cache; `fixed` is not used."""
+    del fixed
+    if not jax.config.jax_compilation_cache_dir:
+        return
+    env, keys, _ = _programs(task_cfg, policies.history_len, episodes, seed)
+    n = jax.tree.leaves(policies)[0].shape[0]
+    shapes = {}
+    for _, alpha in learned or ():
+        if budget.at(alpha).rounds > 1:
+            shapes.setdefault(budget.at(alpha).iterations, alpha)
+    for size in sizes:
+        for alpha in shapes.values():
+            if size >= n or not wanted():
+                continue
+            attack.compile_ahead(env, policies, alpha, budget, keys, selection_keys(seed, budget), n_policies=size)
+
+
 def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
                       fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
                       budget: AttackBudget = DEFAULT_BUDGET, log=print,

@@ -129,7 +129,9 @@ class Unit:
     (progress(fraction) may be called as it goes), `estimate` is the device seconds it is expected to take. A
     `derived` unit (a table, a figure file, the report) only reads kept results and writes files: it always runs,
     and computes nothing. `prepare()`, where given, compiles the unit's programs without running them: `execute`
-    calls it in a thread while the unit before it runs."""
+    calls it in a thread while the unit before it runs. `speculate(wanted)`, where given, then compiles in the same
+    thread the programs the unit may need besides (an evaluation's further attack rounds), one at a time while
+    wanted() holds: until the unit is due to start."""
 
     stage: str
     name: str
@@ -138,6 +140,7 @@ class Unit:
     run: Callable[[Callable[[float], None]], None]
     derived: bool = False
     prepare: Callable[[], Any] | None = None
+    speculate: Callable[[Callable[[], bool]], Any] | None = None
     compile: float = 0.0  # the part of `estimate` that is compiling (`expected` hides it behind the unit before)
 
 
@@ -163,9 +166,14 @@ class Context:
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     counted: set = dataclasses.field(default_factory=set)  # program shapes and (run, condition) units estimated
 
-    def check_time(self) -> None:
-        if self.deadline is not None and time.perf_counter() >= self.deadline:
+    def check_time(self, need: float = 0.0) -> None:
+        """Stop at the deadline, or `need` seconds before it: what is expected to take `need` would end past it."""
+        if self.deadline is None:
+            return
+        if time.perf_counter() >= self.deadline:
             raise Stopped("the time limit was reached")
+        if time.perf_counter() + need >= self.deadline:
+            raise Stopped(f"the time limit was reached: the next condition (est. {need:.0f} s) would end past it")
 
 
 # --- training runs -------------------------------------------------------------------------------------------------
@@ -282,11 +290,17 @@ def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, floa
     if d is not None:
         ctx.counted.update([(d, n) for n in fixed] + [(d, alpha_key(a)) for _, a in learned])
     clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
-    attack_steps = sum(b.at(alpha).env_steps for alpha in new_learned) * b.seeds * cfg.seeds
+    c = r["eval_compile"] * new_programs
+    return len(new_fixed) * clean + sum(_attack_estimate(ctx, cfg, a) for a in new_learned) + c, c
+
+
+def _attack_estimate(ctx: Context, cfg: TrainConfig, alpha: float) -> float:
+    """Seconds of one learned condition at α for every seed of `cfg`, compile excluded: one round at α's budget and,
+    where the budget allows further rounds, FURTHER_ROUNDS of that."""
+    r, b = _rates(ctx), ctx.preset.budget
     rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
     further = 1.0 + (FURTHER_ROUNDS if b.rounds > 1 else 0.0)
-    c = r["eval_compile"] * new_programs
-    return len(new_fixed) * clean + attack_steps / rate * further + c, c
+    return b.at(alpha).env_steps * b.seeds * cfg.seeds / rate * further
 
 
 def _fig4_estimate(ctx: Context, cfg: TrainConfig) -> float:
@@ -326,13 +340,23 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
               learned: list[tuple[str, float]], stage: str) -> Unit:
     def run(progress: Callable[[float], None]) -> None:
         c, policies = evaluate.load_run(d)
+        kw = _eval_kw(ctx, fixed, learned)
+        # each learned condition's expected seconds for the seeds it still lacks (0 where the store has them all)
+        need = [_attack_estimate(ctx, c, a) * evaluate.pending_units(c.task_config(), policies, ctx.store,
+                                                                     **{**kw, "fixed": (), "learned": [(n, a)]})
+                / c.seeds for n, a in learned]
+        if learned and need[0] and ctx.store.puts:  # a command's first work always starts: every command moves on
+            ctx.check_time(need[0])
         done = [0]
 
-        def after_condition(_line: str) -> None:  # a learned condition is kept: report it, stop here at the deadline
+        def after_condition(line: str) -> None:  # a learned condition is kept: report it, stop here at the deadline
+            from tqdm import tqdm
+
+            tqdm.write(f"{stage}/{label}:{line}")  # above the stage's bar, where there is one
             done[0] += 1
             progress(done[0] / max(len(learned), 1))
             if done[0] < len(learned):  # after the last one the unit is done: it finishes
-                ctx.check_time()
+                ctx.check_time(need[done[0]])  # and the next starts only where it is expected to end in time
 
         _evaluate(ctx, c, policies, fixed, learned, ctx.store, log=after_condition)
 
@@ -341,8 +365,14 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
             c, policies = evaluate.load_run(d)
             evaluate.prepare_evaluation(c.task_config(), policies, **_eval_kw(ctx, fixed, learned))
 
+    def speculate(wanted: Callable[[], bool]) -> None:
+        if _finished(d):
+            c, policies = evaluate.load_run(d)
+            evaluate.prepare_further_rounds(c.task_config(), policies, wanted, **_eval_kw(ctx, fixed, learned))
+
     t, c = _eval_estimate(ctx, cfg, learned, fixed, d)
-    return Unit(stage, label, t, lambda: _conditions_done(ctx, d, fixed, learned), run, prepare=prepare, compile=c)
+    return Unit(stage, label, t, lambda: _conditions_done(ctx, d, fixed, learned), run, prepare=prepare,
+                speculate=speculate, compile=c)
 
 
 def suite_conditions() -> tuple[tuple[str, ...], list[tuple[str, float]]]:
@@ -601,26 +631,32 @@ class _Ahead:
     """The next unit's programs, compiled in a thread while the current unit runs (`Unit.prepare`): the device
     trains one run while the host compiles the next. A unit waits for its own before it starts, so nothing is
     compiled twice; a prepare that fails is reported, and the unit then compiles when it runs (where the same
-    error, if it is one, stops it)."""
+    error, if it is one, stops it). Its `speculate` compiles until the unit is due (it waits for one compile at
+    most)."""
 
     def __init__(self) -> None:
         self.unit: Unit | None = None
         self.thread: threading.Thread | None = None
         self.error: BaseException | None = None
+        self.due = threading.Event()
 
     def start(self, u: Unit) -> None:
         def work() -> None:
             try:
                 u.prepare()
+                if u.speculate is not None:
+                    u.speculate(lambda: not self.due.is_set())
             except Exception as e:  # noqa: BLE001 (reported when the unit starts)
                 self.error = e
 
         self.unit, self.error = u, None
+        self.due.clear()
         self.thread = threading.Thread(target=work, name=f"compile {u.name}", daemon=True)
         self.thread.start()
 
     def close(self) -> None:
         """Wait for a compile still running: the process must not exit while XLA compiles in a thread."""
+        self.due.set()  # no more speculative compiles
         if self.thread is not None and self.thread.is_alive():
             print(f"finishing the compile of {self.unit.stage}/{self.unit.name} started ahead (up to a compile's "
                   "time) before stopping", file=sys.stderr, flush=True)
@@ -629,6 +665,7 @@ class _Ahead:
     def wait(self, u: Unit) -> None:
         if self.unit is not u:
             return
+        self.due.set()
         self.thread.join()
         if self.error is not None:
             print(f"compiling {u.stage}/{u.name} ahead failed ({self.error!r}); it compiles when it starts",
@@ -681,6 +718,10 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
             ahead.close()
         bar.close()
     return {"computed": computed, "store_puts": ctx.store.puts, "store_hits": ctx.store.hits}
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
 
 def dry_run(ctx: Context, units: list[Unit]) -> str:
@@ -799,16 +840,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         return 0
     ctx.ahead = ahead_on(backend)  # what runs here
-    previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    previous = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt("SIGTERM")))
     t0 = time.perf_counter()
+    # DIR/commands.jsonl: each command's start and end, what it ran on and how it ended (the provenance of the
+    # store's units, whose own records say when and on which device each was made)
+    log = out / "commands.jsonl"
+    runlog.append_jsonl(log, {"start": _now(), "argv": list(sys.argv[1:] if argv is None else argv),
+                              "versions": runlog.versions()})
+    outcome = "error"
     try:
         res = execute(ctx, units, progress=not args.no_progress)
+        outcome = "done"
     except (Stopped, KeyboardInterrupt) as e:
-        print(f"\nstopped ({e or 'interrupted'}): every finished unit is kept in {out}; run the same command to "
-              "continue", file=sys.stderr, flush=True)
+        outcome = f"stopped: {str(e) or 'Ctrl-C'}"
+        print(f"\n{outcome}: every finished unit is kept in {out}; run the same command to continue",
+              file=sys.stderr, flush=True)
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
+        runlog.append_jsonl(log, {"end": _now(), "seconds": round(time.perf_counter() - t0, 1), "outcome": outcome,
+                                  "store_puts": ctx.store.puts})
     print(f"done in {time.perf_counter() - t0:.0f} s: {len(res['computed'])} unit(s) computed, {res['store_puts']} new "
           f"result(s) kept, {res['store_hits']} found in the store; report: {out / 'report.md'}", flush=True)
     return 0

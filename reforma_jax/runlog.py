@@ -43,6 +43,14 @@ def read_jsonl(path: str | Path) -> list[dict]:
     return [json.loads(r) for r in path.read_text().splitlines()] if path.exists() else []
 
 
+def append_jsonl(path: str | Path, row: dict[str, Any]) -> None:
+    """Append one row to a JSON-lines log, in one write (a reader sees whole lines)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
 def check_writable(path: str | Path) -> None:
     """Raise ValueError naming `path` if it cannot be written: checked before an evaluation starts, so that a bad
     output path fails in a second rather than after the GPU has computed every condition."""

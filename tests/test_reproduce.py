@@ -132,8 +132,11 @@ def test_a_time_limit_stops_cleanly_and_the_same_command_continues(tmp_path, cap
     (the stop between units; a training run stopped mid-way resumes from its checkpoint, tests/test_train.py)."""
     argv = ["--out", str(tmp_path), "--only", "table2", *ARGS]
     assert reproduce.main([*argv, "--time-limit", "1e-9"]) == 130
-    assert "the same command" in capsys.readouterr().err
+    assert "stopped: the time limit was reached" in capsys.readouterr().err
     assert not (tmp_path / "tables").exists()
+    start, end = [json.loads(r) for r in (tmp_path / "commands.jsonl").read_text().splitlines()]
+    assert start["argv"][-2:] == ["--time-limit", "1e-9"] and start["versions"]["jax"]
+    assert end["outcome"] == "stopped: the time limit was reached" and end["store_puts"] == 0
 
 
 def test_a_unit_stopped_part_way_counts_its_time_when_it_finishes(tmp_path):
@@ -187,9 +190,9 @@ def test_an_estimate_counts_a_compile_ahead_only_where_it_outlasts_the_unit_befo
 
 
 def test_the_next_unit_compiles_while_one_runs(tmp_path, capsys):
-    """`execute` prepares the next unit in a thread while one runs and waits for it before that unit starts; a
-    prepare that fails is reported and its unit still runs; a unit the time limit will not let start is not
-    prepared; with `ahead` off nothing is."""
+    """`execute` prepares the next unit in a thread while one runs and waits for it before that unit starts; its
+    speculative compiles go on until it is due, then stop; a prepare that fails is reported and its unit still runs;
+    a unit the time limit will not let start is not prepared; with `ahead` off nothing is."""
     ctx = reproduce.Context(out=tmp_path, preset=reproduce.PRESETS["tiny"], controllers=("parity",),
                             tasks=("hover",), store=reproduce.Store(tmp_path / "store"), methods=("ppo",),
                             backend="cpu")
@@ -202,16 +205,23 @@ def test_the_next_unit_compiles_while_one_runs(tmp_path, capsys):
                 raise RuntimeError("no compiler")
             log.append(f"prepared {name}")
 
+        def speculate(wanted):  # compiles while the unit is not due: here until it is, one 0.05-s "compile" at a time
+            n = 0
+            while wanted():
+                time.sleep(0.05)
+                n += 1
+            log.append(f"speculated {name}" + (" a while" if n >= 3 else ""))
+
         def run(_progress):
             time.sleep(seconds)
             log.append(f"ran {name}")
 
-        return reproduce.Unit("train", name, 1.0, lambda: False, run, prepare=prepare)
+        return reproduce.Unit("train", name, 1.0, lambda: False, run, prepare=prepare, speculate=speculate)
 
     between = reproduce.Unit("train", "x", 0.0, lambda: False, lambda _p: log.append("ran x"))  # nothing to prepare
     reproduce.execute(ctx, [unit("a"), between, unit("b"), unit("c", fail=True)], progress=False)
     # a's own prepare is not called (it runs first), b's once (not again at x)
-    assert log == ["ran a", "ran x", "prepared b", "ran b", "ran c"]
+    assert log == ["ran a", "ran x", "prepared b", "speculated b", "ran b", "ran c"]
     assert "compiling train/c ahead failed (RuntimeError('no compiler'))" in capsys.readouterr().err
     times = json.loads((tmp_path / "timings.json").read_text())
     assert times["train/b"] >= 0.25  # its wait for the compile counts in its time
@@ -222,14 +232,19 @@ def test_the_next_unit_compiles_while_one_runs(tmp_path, capsys):
         reproduce.execute(ctx, [unit("d", seconds=0.6), unit("e")], progress=False)
     assert log == ["ran d"]
     log.clear()
-    ctx.deadline, ctx.ahead = None, False
+    ctx.deadline = None  # h runs 0.6 s: i's prepare (0.3 s) is done by then, its speculation goes on until i is due
+    reproduce.execute(ctx, [unit("h", seconds=0.6), unit("i")], progress=False)
+    assert log == ["prepared i", "ran h", "speculated i a while", "ran i"]
+    log.clear()
+    ctx.ahead = False
     reproduce.execute(ctx, [unit("f"), unit("g")], progress=False)
     assert log == ["ran f", "ran g"]
 
 
 def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, tmp_path):
     """Past the deadline, an evaluation unit stops after the learned condition it is in, and that condition is kept:
-    a unit longer than a job's time limit still moves forward at every call."""
+    a unit longer than a job's time limit still moves forward at every call. Once the command has kept something, no
+    condition starts whose estimate would end past the limit (a job killed at its limit would lose it)."""
     ctx = reproduce.Context(out=paper_dir, preset=reproduce.PRESETS["tiny"], controllers=("parity",),
                             tasks=("hover",), store=reproduce.Store(tmp_path / "store"), methods=METHODS,
                             backend="cpu", deadline=0.0)
@@ -245,3 +260,13 @@ def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, t
     last = reproduce.eval_unit(ctx, cfg, d, "v", ("none",), learned[:1], "evaluate")
     last.run(seen.append)
     assert last.done() and seen == [0.5, 1.0]
+    # once the command has kept something, a condition is not started where its estimate would end past the limit
+    puts = ctx.store.puts
+    ctx.deadline = time.perf_counter() + 3600.0
+    ctx.check_time(60.0)
+    with pytest.raises(reproduce.Stopped, match=r"next condition \(est\. 7200 s\) would end past it"):
+        ctx.check_time(7200.0)
+    ctx.deadline = 0.0
+    with pytest.raises(reproduce.Stopped):
+        reproduce.eval_unit(ctx, cfg, d, "w", ("none",), [("learned0.5x", 0.2)], "evaluate").run(seen.append)
+    assert ctx.store.puts == puts  # nothing computed, not even its fixed conditions

@@ -258,11 +258,14 @@ def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: A
 
 
 def compile_ahead(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, score_keys: jax.Array,
-                  select_keys: jax.Array | None = None) -> None:
+                  select_keys: jax.Array | None = None, n_policies: int | None = None) -> None:
     """Compile the first round of `learned_attack` with these arguments for their shapes, without running it: the
     persistent compilation cache keeps the program for the call that runs it (reproduce compiles the next
-    evaluation's attacks while one runs). A later round against fewer policies is another shape, not compiled here."""
+    evaluation's attacks while one runs). A later round against fewer policies is another shape: `n_policies`
+    compiles the round for that many of `policies` instead."""
     budget, program, sel = _round_setup(env, alpha, budget, score_keys, select_keys)
+    if n_policies is not None:
+        policies = index(policies, np.arange(n_policies))
     S, key = jax.tree.leaves(policies)[0].shape[0], jax.random.PRNGKey(0)
     one = jax.eval_shape(lambda k: fresh_adversaries(k, budget.seeds, budget.ppo), key)
     fresh = jax.tree.map(lambda x: jax.ShapeDtypeStruct((S,) + x.shape, x.dtype), one)

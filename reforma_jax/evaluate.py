@@ -175,11 +175,12 @@ def prepare_further_rounds(task_cfg: tasks.TaskConfig, policies: Policy, wanted:
     for _, alpha in learned or ():
         if budget.at(alpha).rounds > 1:
             shapes.setdefault(budget.at(alpha).iterations, alpha)
-    for size in sizes:
-        for alpha in shapes.values():
-            if size >= n or not wanted():
-                continue
-            attack.compile_ahead(env, policies, alpha, budget, keys, selection_keys(seed, budget), n_policies=size)
+    # the longest budget first: its α (α_train, 0.5 α_train) are where the measured spreads called for more rounds
+    for _, alpha in sorted(shapes.items(), reverse=True):
+        for size in sizes:
+            if size < n and wanted():
+                attack.compile_ahead(env, policies, alpha, budget, keys, selection_keys(seed, budget),
+                                     n_policies=size)
 
 
 def evaluate_policies(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,

@@ -1,0 +1,139 @@
+"""When each evaluation condition of a `reproduce` DIR was made, on which device, and how long it took.
+
+The result store keeps, per unit (a policy seed × condition), when and on which device it was made; this groups a
+DIR's units by run and condition and times each condition as the gap since the condition made before it. Where
+DIR/commands.jsonl (written by `python -m reforma_jax.reproduce`) says a command started in between, the gap counts
+from that command's start; without it, the first condition of a command also counts the time between commands.
+DIR/timings.json (each unit's seconds) is copied beside.
+
+    python experiments/reproduce_timeline.py DIR --task gate --controller parity --out bench/FILE.json
+
+Prints a markdown table (one row per run) and writes the JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from reforma_jax import evaluate
+from reforma_jax.policy import fingerprint
+from reforma_jax.runlog import read_jsonl, write_json
+from reforma_jax.store import Store
+from reforma_jax.treeutil import index
+
+
+def _time(s: str) -> datetime:
+    return datetime.strptime(s, "%Y-%m-%dT%H:%M:%S%z")
+
+
+def _label(key: dict[str, Any]) -> str:
+    return key["condition"] if key["condition"] != "learned" else f"learned α={float(key['alpha']):g}"
+
+
+def runs_by_policy(out: Path, task: str, controller: str) -> dict[str, str]:
+    """{policy fingerprint: run name} for DIR's runs of this task and controller."""
+    prints = {}
+    for d in sorted((out / "runs").iterdir()):
+        if not (d / "config.json").is_file():
+            continue
+        cfg = json.loads((d / "config.json").read_text())
+        if cfg["task"] != task or cfg["controller"] != controller:
+            continue
+        _, policies = evaluate.load_run(d)
+        for i in range(cfg["seeds"]):
+            prints[fingerprint(index(policies, i))] = d.name
+    return prints
+
+
+def timeline(out: Path, task: str, controller: str) -> dict[str, Any]:
+    prints = runs_by_policy(out, task, controller)
+    groups: dict[tuple[str, str], dict[str, Any]] = {}
+    for u in Store(out / "store").units():
+        key = u["key"]
+        if key.get("kind") != "evaluation" or key["policy"] not in prints:
+            continue
+        g = groups.setdefault((prints[key["policy"]], _label(key)), {"finished": u["made"]["time"], "devices": set(),
+                                                                      "policy_seeds": 0, "adversaries_per_seed": []})
+        g["finished"] = max(g["finished"], u["made"]["time"])
+        g["devices"].update(u["made"].get("devices", []))
+        g["policy_seeds"] += 1
+        if key["condition"] == "learned":
+            g["iterations"] = key["budget"]["iterations"]
+            g["adversaries_per_seed"].append(len(u["value"].get("per_adversary") or []))
+    starts = sorted(_time(r["start"]) for r in read_jsonl(out / "commands.jsonl") if "start" in r)
+    order = sorted(groups, key=lambda k: groups[k]["finished"])
+    before = None
+    for k in order:
+        t = _time(groups[k]["finished"])
+        since = [s for s in starts if before is None or s > before]
+        since = [s for s in since if s <= t]
+        if since:  # the first condition of a command
+            groups[k]["seconds"], groups[k]["first_of_a_command"] = (t - since[-1]).total_seconds(), True
+        elif before is not None:
+            groups[k]["seconds"] = (t - before).total_seconds()
+        before = t
+    runs: dict[str, dict[str, Any]] = {}
+    for (run, label), g in sorted(groups.items(), key=lambda kv: kv[1]["finished"]):
+        g["devices"] = sorted(g["devices"])
+        if not g["adversaries_per_seed"]:
+            del g["adversaries_per_seed"]
+        runs.setdefault(run, {})[label] = g
+    return runs
+
+
+def markdown(runs: dict[str, dict[str, Any]], timings: dict[str, float], commands: bool = True) -> str:
+    lines = ["| run | unit s | fixed conditions s | learned conditions: s (policies that took more rounds) |",
+             "|---|---|---|---|"]
+    for run, conds in runs.items():
+        name = f"evaluate/{run.rsplit('-', 1)[0]}"  # a run dir is <controller>-<task>-<method>-<config digest>
+        unit = (f"{timings[name]:.0f}" if name in timings else
+                f"{timings[name + ':partial']:.0f} so far" if name + ":partial" in timings else "–")
+        fixed = sum(c.get("seconds", 0.0) for n, c in conds.items() if not n.startswith("learned"))
+        learned = [f"{n[len('learned '):]} {c.get('seconds', float('nan')):.0f}"
+                   f"{'*' if c.get('first_of_a_command') else ''}"
+                   f" ({sum(a > min(c['adversaries_per_seed']) for a in c['adversaries_per_seed'])})"
+                   for n, c in conds.items() if n.startswith("learned")]
+        lines.append(f"| {run} | {unit} | {fixed:.0f} | {', '.join(learned)} |")
+    note = ("* the first condition of a command: counted from its start" if commands else
+            "no DIR/commands.jsonl: the first condition of each command counts the time since the condition made "
+            "before it, the time between commands included")
+    return "\n".join(lines) + f"\n({note})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dir", type=Path, help="a reproduce --out DIR")
+    ap.add_argument("--task", default="gate", choices=("hover", "gate"))
+    ap.add_argument("--controller", default="parity", choices=("parity", "cascade"))
+    ap.add_argument("--command", default="", help="the reproduce command(s) that made the units, for the record")
+    ap.add_argument("--versions-from", type=Path, default=None,
+                    help="a JSON whose 'versions' to record where DIR has no commands.jsonl (made before it existed)")
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    if not (args.dir / "store").is_dir() or not (args.dir / "runs").is_dir():
+        print(f"error: {args.dir} has no store/ and runs/: not a reproduce --out DIR", file=sys.stderr)
+        return 2
+    runs = timeline(args.dir, args.task, args.controller)
+    timings = json.loads((args.dir / "timings.json").read_text()) if (args.dir / "timings.json").is_file() else {}
+    stage = f"evaluate/{args.controller}-{args.task}-"
+    timings = {k: v for k, v in timings.items() if k.startswith(stage)}
+    commands = read_jsonl(args.dir / "commands.jsonl")
+    versions = next((r["versions"] for r in commands if "versions" in r), None)
+    if versions is None and args.versions_from is not None:
+        versions = json.loads(args.versions_from.read_text())["versions"]
+    devices = sorted({d for conds in runs.values() for c in conds.values() for d in c["devices"]})
+    dates = sorted({c["finished"][:10] for conds in runs.values() for c in conds.values()})
+    write_json(args.out, {"artifact": args.out.stem, "command": args.command, "device": ", ".join(devices),
+                          "dates": dates, "versions": versions, "commands": commands, "timings_s": timings,
+                          "conditions": runs})
+    print(markdown(runs, timings, commands=bool(commands)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -17,6 +17,7 @@ import re
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import pytest
@@ -270,3 +271,24 @@ def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, t
     with pytest.raises(reproduce.Stopped):
         reproduce.eval_unit(ctx, cfg, d, "w", ("none",), [("learned0.5x", 0.2)], "evaluate").run(seen.append)
     assert ctx.store.puts == puts  # nothing computed, not even its fixed conditions
+
+
+def test_the_timeline_of_a_dir_times_every_condition(paper_dir, tmp_path, capsys):
+    """experiments/reproduce_timeline.py: every run's conditions, each with its device and seconds, the first
+    counted from the start of the command that made it (DIR/commands.jsonl)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    try:
+        import reproduce_timeline
+    finally:
+        sys.path.pop(0)
+    out = tmp_path / "timeline.json"
+    args = ["--task", "hover", "--controller", "parity", "--out", str(out)]
+    assert reproduce_timeline.main([str(paper_dir), *args]) == 0
+    res = json.loads(out.read_text())
+    assert len(res["conditions"]) == len(METHODS) and res["versions"]["jax"] == jax.__version__
+    conds = [c for run in res["conditions"].values() for c in run.values()]
+    assert all(c["devices"] == [jax.devices()[0].device_kind] and c["seconds"] >= 0 for c in conds)
+    assert conds[0]["first_of_a_command"]
+    assert all(len(c["adversaries_per_seed"]) == c["policy_seeds"] for c in conds if "iterations" in c)
+    assert "(* the first condition of a command" in capsys.readouterr().out
+    assert reproduce_timeline.main([str(tmp_path), "--out", str(out)]) == 2

@@ -9,6 +9,7 @@ REFORMA's phase 2 is cut to one chunk, whose compile and training are left out (
 "rest").
 
     PYTHONUNBUFFERED=1 python experiments/profile_train.py [--preset gpu] [--steps 5e6] [--seeds 10]
+    python experiments/profile_train.py --methods rolah --set iters_per_chunk=20 --set score_every=20  # half the scores
     python experiments/profile_train.py --preset cpu --steps 8e4 --seeds 1 --methods ppo     # CPU smoke run
 
 Writes `profile_train.json` (every run's summary) under --out and prints a markdown table.
@@ -26,7 +27,7 @@ from typing import Any
 import jax
 
 from reforma_jax import methods
-from reforma_jax.config import build_config
+from reforma_jax.config import build_config, parse_value
 from reforma_jax.runlog import versions, write_json
 from reforma_jax.train import run
 
@@ -58,8 +59,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--task", default="hover")
     ap.add_argument("--methods", default="ppo,rolah,reforma")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config override for every run, e.g. --set score_every=20 --set iters_per_chunk=20")
     ap.add_argument("--out", default=os.environ.get("OUT", "profile_out"))
     args = ap.parse_args(argv)
+    bad = [kv for kv in args.set if "=" not in kv]
+    if bad:
+        ap.error(f"--set takes KEY=VALUE, got {bad[0]!r}")
+    extra = {k: parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     names = [m.strip() for m in args.methods.split(",") if m.strip()]
     for m in names:
         methods.get(m)  # an unknown method is a clear error before anything runs
@@ -67,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res: dict[str, Any] = {"artifact": "profile_train", "versions": versions(), "settings": vars(args), "runs": {}}
     rows = {}
     for m in names:
-        base = {"task": args.task, "method": m, "seeds": args.seeds, "total_steps": int(args.steps)}
+        base = {"task": args.task, "method": m, "seeds": args.seeds, "total_steps": int(args.steps), **extra}
         epochs = build_config(args.preset, base).ppo.num_epochs
         if epochs < 2:
             ap.error(f"the {args.preset} preset trains {epochs} PPO epoch(s): the split needs at least 2")

@@ -163,6 +163,7 @@ class Context:
     backend: str  # whose RATES the estimates use (a DEVICE_NAMES key): this machine's, or --estimate-for
     deadline: float | None = None  # perf_counter() past which no unit starts and training stops at a chunk
     ahead: bool = True  # compile the next unit's programs while one runs (`Unit.prepare`; --ahead)
+    finished_units: int = 0  # units this command finished (`execute`): with the store's puts, whether it moved on
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     counted: set = dataclasses.field(default_factory=set)  # program shapes and (run, condition) units estimated
 
@@ -345,7 +346,8 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
         need = [_attack_estimate(ctx, c, a) * evaluate.pending_units(c.task_config(), policies, ctx.store,
                                                                      **{**kw, "fixed": (), "learned": [(n, a)]})
                 / c.seeds for n, a in learned]
-        if learned and need[0] and ctx.store.puts:  # a command's first work always starts: every command moves on
+        # a command's first work always starts (every command moves on); after a unit or a kept result, only in time
+        if learned and need[0] and (ctx.store.puts or ctx.finished_units):
             ctx.check_time(need[0])
         done = [0]
 
@@ -713,6 +715,7 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
                     times[key] = times.pop(key + ":partial", 0.0) + time.perf_counter() - t0
                     runlog.write_json(_timings_path(ctx), times)
                     computed.append(key)
+                    ctx.finished_units += 1
                 bar.update(base + est[u.name] - bar.n)
         finally:  # a stop or an error: the compile running ahead finishes before the process may exit
             ahead.close()

@@ -271,6 +271,11 @@ def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, t
     with pytest.raises(reproduce.Stopped):
         reproduce.eval_unit(ctx, cfg, d, "w", ("none",), [("learned0.5x", 0.2)], "evaluate").run(seen.append)
     assert ctx.store.puts == puts  # nothing computed, not even its fixed conditions
+    # the same after a unit that keeps nothing in the store (a training run) finished in this command
+    fresh = dataclasses.replace(ctx, store=reproduce.Store(tmp_path / "store2"), finished_units=1)
+    with pytest.raises(reproduce.Stopped):
+        reproduce.eval_unit(fresh, cfg, d, "w", ("none",), [("learned0.5x", 0.2)], "evaluate").run(seen.append)
+    assert fresh.store.puts == 0
 
 
 def test_the_timeline_of_a_dir_times_every_condition(paper_dir, tmp_path, capsys):

@@ -137,6 +137,17 @@ def pending_units(task_cfg: tasks.TaskConfig, policies: Policy, store: Store, **
     return sum(store.get(d) is None for ds in dets.values() for d in ds)
 
 
+def _budget_shapes(learned: list[tuple[str, float]] | None, budget: AttackBudget,
+                   further: bool = False) -> dict[int, float]:
+    """{iterations: one α of `learned` with that budget}: one attack program per budget shape, the α of one budget
+    share it (α is traced); `further`: only budgets that allow more than one round."""
+    shapes: dict[int, float] = {}
+    for _, alpha in learned or ():
+        if not further or budget.at(alpha).rounds > 1:
+            shapes.setdefault(budget.at(alpha).iterations, alpha)
+    return shapes
+
+
 def prepare_evaluation(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes: int = 1024, seed: int = 12345,
                        fixed: tuple[str, ...] = FIXED, learned: list[tuple[str, float]] | None = None,
                        budget: AttackBudget = DEFAULT_BUDGET) -> None:
@@ -150,10 +161,7 @@ def prepare_evaluation(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes
     env, keys, clean = _programs(task_cfg, policies.history_len, episodes, seed)
     if fixed:
         clean.lower(policies, tasks.Disturbance.parse(fixed[0])).compile()
-    shapes = {}  # one program per budget shape: the α of one budget share it (α is traced)
-    for _, alpha in learned or ():
-        shapes.setdefault(budget.at(alpha).iterations, alpha)
-    for alpha in shapes.values():
+    for alpha in _budget_shapes(learned, budget).values():
         attack.compile_ahead(env, policies, alpha, budget, keys, selection_keys(seed, budget))
 
 
@@ -171,10 +179,7 @@ def prepare_further_rounds(task_cfg: tasks.TaskConfig, policies: Policy, wanted:
         return
     env, keys, _ = _programs(task_cfg, policies.history_len, episodes, seed)
     n = jax.tree.leaves(policies)[0].shape[0]
-    shapes = {}
-    for _, alpha in learned or ():
-        if budget.at(alpha).rounds > 1:
-            shapes.setdefault(budget.at(alpha).iterations, alpha)
+    shapes = _budget_shapes(learned, budget, further=True)
     # the longest budget first: its α (α_train, 0.5 α_train) are where the measured spreads called for more rounds
     for _, alpha in sorted(shapes.items(), reverse=True):
         for size in sizes:

@@ -42,7 +42,7 @@ from reforma_jax.rl import attack
 from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rundir import RunDir
-from reforma_jax.store import Store, digest
+from reforma_jax.store import Store, digest, now
 
 TASKS = ("hover", "gate")
 STAGES = ("train", "evaluate", "tables", "table4", "fig3", "fig4", "report")
@@ -723,10 +723,6 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
     return {"computed": computed, "store_puts": ctx.store.puts, "store_hits": ctx.store.hits}
 
 
-def _now() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
-
-
 def dry_run(ctx: Context, units: list[Unit]) -> str:
     times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
     lines = [f"plan: preset {ctx.preset.name}, controllers {', '.join(ctx.controllers)}, tasks "
@@ -848,7 +844,7 @@ def main(argv: list[str] | None = None) -> int:
     # DIR/commands.jsonl: each command's start and end, what it ran on and how it ended (the provenance of the
     # store's units, whose own records say when and on which device each was made)
     log = out / "commands.jsonl"
-    runlog.append_jsonl(log, {"start": _now(), "argv": list(sys.argv[1:] if argv is None else argv),
+    runlog.append_jsonl(log, {"start": now(), "argv": list(sys.argv[1:] if argv is None else argv),
                               "versions": runlog.versions()})
     outcome = "error"
     try:
@@ -861,7 +857,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
-        runlog.append_jsonl(log, {"end": _now(), "seconds": round(time.perf_counter() - t0, 1), "outcome": outcome,
+        runlog.append_jsonl(log, {"end": now(), "seconds": round(time.perf_counter() - t0, 1), "outcome": outcome,
                                   "store_puts": ctx.store.puts})
     print(f"done in {time.perf_counter() - t0:.0f} s: {len(res['computed'])} unit(s) computed, {res['store_puts']} new "
           f"result(s) kept, {res['store_hits']} found in the store; report: {out / 'report.md'}", flush=True)

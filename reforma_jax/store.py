@@ -22,6 +22,11 @@ from typing import Any
 VERSION = 1  # bump when the meaning of a stored value changes: every unit is then recomputed
 
 
+def now() -> str:
+    """The local time as the records write it (a unit's `made.time`, reproduce's DIR/commands.jsonl)."""
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
 def default_root() -> Path:
     """$REFORMA_JAX_STORE, else the user's cache folder (XDG_CACHE_HOME or ~/.cache)/reforma_jax/store."""
     if os.environ.get("REFORMA_JAX_STORE"):
@@ -72,7 +77,7 @@ class Store:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
         body = json.dumps({"key": determinants, "value": value,
-                           "made": {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **(made or {})}})
+                           "made": {"time": now(), **(made or {})}})
         with tmp.open("w") as f:
             f.write(body)
             f.flush()

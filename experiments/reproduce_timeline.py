@@ -1,4 +1,5 @@
-"""When each evaluation condition of a `reproduce` DIR was made, on which device, and how long it took.
+"""When each evaluation condition of a `reproduce` DIR was made, on which device, and how long it took; or, with
+`--stage train`, what each training run of the DIR cost.
 
 The result store keeps, per unit (a policy seed × condition), when and on which device it was made; this groups a
 DIR's units by run and condition and times each condition as the gap since the condition made before it. Where
@@ -7,8 +8,11 @@ from that command's start; without it, the first condition of a command also cou
 DIR/timings.json (each unit's seconds) is copied beside.
 
     python experiments/reproduce_timeline.py DIR --task gate --controller parity --out bench/FILE.json
+    python experiments/reproduce_timeline.py DIR --stage train --task gate --controller cascade --out bench/FILE.json
 
-Prints a markdown table (one row per run) and writes the JSON.
+Prints a markdown table (one row per run) and writes the JSON. The train record is each run's summary.json (its
+phases' compile and train seconds, env steps/s, returns, device) beside its unit's seconds in DIR/timings.json (the
+unit's wait for what was compiled ahead of it included).
 """
 
 from __future__ import annotations
@@ -86,13 +90,45 @@ def timeline(out: Path, task: str, controller: str) -> dict[str, Any]:
     return runs
 
 
+def train_record(out: Path, task: str, controller: str) -> dict[str, dict[str, Any]]:
+    """{run name: its summary.json} for DIR's finished training runs of this task and controller."""
+    runs = {}
+    for d in sorted((out / "runs").iterdir()):
+        if not (d / "summary.json").is_file() or not (d / "config.json").is_file():
+            continue
+        cfg = json.loads((d / "config.json").read_text())
+        if cfg["task"] == task and cfg["controller"] == controller:
+            runs[d.name] = json.loads((d / "summary.json").read_text())
+    return runs
+
+
+def _unit(name: str, timings: dict[str, float]) -> str:
+    return (f"{timings[name]:.0f}" if name in timings else
+            f"{timings[name + ':partial']:.0f} so far" if name + ":partial" in timings else "–")
+
+
+def _phases(p1: dict[str, Any], p2: dict[str, Any] | None, key: str) -> str:
+    return f"{p1.get(key, 0.0):.1f} + {p2.get(key, 0.0):.1f}" if p2 else f"{p1[key]:.1f}"
+
+
+def markdown_train(runs: dict[str, dict[str, Any]], timings: dict[str, float]) -> str:
+    lines = ["| run | unit s | wall s | train s (phase 1 + 2) | compile s (phase 1 + 2) | env steps/s, all seeds "
+             "(phase 1; phase 2) | return |", "|---|---|---|---|---|---|---|"]
+    for run, s in runs.items():
+        p1, p2 = s.get("phase1", {}), s.get("phase2")
+        rate = f"{p1['env_steps_per_s']:.3g}" if p1.get("train_s") else "–"
+        rate += f"; {p2['env_steps_per_s']:.3g}" if p2 else ""
+        lines.append(f"| {run} | {_unit('train/' + run.rsplit('-', 1)[0], timings)} | {s['wall_s']:.1f} | "
+                     f"{_phases(p1, p2, 'train_s')} | {_phases(p1, p2, 'compile_s')} | {rate} | "
+                     f"{s['normalized_return_mean']:.3f} ± {s['normalized_return_std']:.3f} |")
+    return "\n".join(lines)
+
+
 def markdown(runs: dict[str, dict[str, Any]], timings: dict[str, float], commands: bool = True) -> str:
     lines = ["| run | unit s | fixed conditions s | learned conditions: s (policies that took more rounds) |",
              "|---|---|---|---|"]
     for run, conds in runs.items():
-        name = f"evaluate/{run.rsplit('-', 1)[0]}"  # a run dir is <controller>-<task>-<method>-<config digest>
-        unit = (f"{timings[name]:.0f}" if name in timings else
-                f"{timings[name + ':partial']:.0f} so far" if name + ":partial" in timings else "–")
+        unit = _unit(f"evaluate/{run.rsplit('-', 1)[0]}", timings)  # a run dir is <controller>-<task>-<method>-<digest>
         fixed = sum(c.get("seconds", 0.0) for n, c in conds.items() if not n.startswith("learned"))
         learned = [f"{n[len('learned '):]} {c.get('seconds', float('nan')):.0f}"
                    f"{'*' if c.get('first_of_a_command') else ''}"
@@ -108,6 +144,7 @@ def markdown(runs: dict[str, dict[str, Any]], timings: dict[str, float], command
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dir", type=Path, help="a reproduce --out DIR")
+    ap.add_argument("--stage", default="evaluate", choices=("evaluate", "train"))
     ap.add_argument("--task", default="gate", choices=("hover", "gate"))
     ap.add_argument("--controller", default="parity", choices=("parity", "cascade"))
     ap.add_argument("--command", default="", help="the reproduce command(s) that made the units, for the record")
@@ -118,14 +155,20 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.dir / "store").is_dir() or not (args.dir / "runs").is_dir():
         print(f"error: {args.dir} has no store/ and runs/: not a reproduce --out DIR", file=sys.stderr)
         return 2
-    runs = timeline(args.dir, args.task, args.controller)
     timings = json.loads((args.dir / "timings.json").read_text()) if (args.dir / "timings.json").is_file() else {}
-    stage = f"evaluate/{args.controller}-{args.task}-"
-    timings = {k: v for k, v in timings.items() if k.startswith(stage)}
+    timings = {k: v for k, v in timings.items() if k.startswith(f"{args.stage}/{args.controller}-{args.task}-")}
     commands = read_jsonl(args.dir / "commands.jsonl")
     versions = next((r["versions"] for r in commands if "versions" in r), None)
     if versions is None and args.versions_from is not None:
         versions = json.loads(args.versions_from.read_text())["versions"]
+    if args.stage == "train":
+        runs = train_record(args.dir, args.task, args.controller)
+        devices = sorted({s["mesh"]["device_kind"] for s in runs.values()})
+        write_json(args.out, {"artifact": args.out.stem, "command": args.command, "device": ", ".join(devices),
+                              "versions": versions, "commands": commands, "timings_s": timings, "runs": runs})
+        print(markdown_train(runs, timings))
+        return 0
+    runs = timeline(args.dir, args.task, args.controller)
     devices = sorted({d for conds in runs.values() for c in conds.values() for d in c["devices"]})
     dates = sorted({c["finished"][:10] for conds in runs.values() for c in conds.values()})
     write_json(args.out, {"artifact": args.out.stem, "command": args.command, "device": ", ".join(devices),

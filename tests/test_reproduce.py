@@ -280,7 +280,8 @@ def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, t
 
 def test_the_timeline_of_a_dir_times_every_condition(paper_dir, tmp_path, capsys):
     """experiments/reproduce_timeline.py: every run's conditions, each with its device and seconds, the first
-    counted from the start of the command that made it (DIR/commands.jsonl)."""
+    counted from the start of the command that made it (DIR/commands.jsonl); with --stage train, every run's
+    record beside its unit's seconds."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
     try:
         import reproduce_timeline
@@ -296,4 +297,10 @@ def test_the_timeline_of_a_dir_times_every_condition(paper_dir, tmp_path, capsys
     assert conds[0]["first_of_a_command"]
     assert all(len(c["adversaries_per_seed"]) == c["policy_seeds"] for c in conds if "iterations" in c)
     assert "(* the first condition of a command" in capsys.readouterr().out
+    args[-1] = str(tmp_path / "train.json")
+    assert reproduce_timeline.main([str(paper_dir), "--stage", "train", *args]) == 0
+    res = json.loads((tmp_path / "train.json").read_text())
+    assert len(res["runs"]) == len(METHODS) and set(res["timings_s"]) == {f"train/parity-hover-{m}" for m in METHODS}
+    assert all(r["mesh"]["device_kind"] == jax.devices()[0].device_kind for r in res["runs"].values())
+    assert "| parity-hover-reforma-n-" in capsys.readouterr().out
     assert reproduce_timeline.main([str(tmp_path), "--out", str(out)]) == 2

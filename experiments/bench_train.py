@@ -7,6 +7,11 @@
 
     PYTHONUNBUFFERED=1 python experiments/bench_train.py [--steps 3e7] [--out DIR]
     python experiments/bench_train.py --only-a --cache /tmp/xla     # twice: cold, then warm compilation cache
+    python experiments/bench_train.py --warm-start [--preset cpu --steps 5e5]   # both, side by side (below)
+
+--warm-start runs A in fresh processes, one after another: with the traced programs kept beside the compilation
+cache (the default) and without them (REFORMA_JAX_KEEP_TRACED=0: the XLA cache alone), each into its own fresh cache
+folder, one cold process and two warm ones each; it writes DIR/bench_warm_start.json and prints a table.
 
 Writes every run directory (metrics.jsonl, evals.json, learning_curve.png, summary.json) under --out and prints a
 markdown table last.
@@ -18,6 +23,9 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import jax
@@ -37,9 +45,13 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--rolah", action="store_true", help="also ROLAH on hover, 1 seed, same budget")
     ap.add_argument("--only-a", action="store_true", help="run A only (the time to 0.88)")
+    ap.add_argument("--warm-start", action="store_true", help="A in fresh processes: cold, warm, warm; with and "
+                    "without the kept traced programs (see above)")
     ap.add_argument("--cache", default=None, metavar="DIR",
                     help="persistent XLA compilation cache in DIR (run twice: the second run is the warm-cache time)")
     args = ap.parse_args()
+    if args.warm_start:
+        return warm_start(args)
     if args.cache:
         from reforma_jax.xla_cache import enable
 
@@ -91,6 +103,37 @@ def main() -> None:
     if r:
         print(f"ROLAH vs PPO (hover, 1 seed, same protagonist budget): train time ratio "
               f"{r['train_s'] / a['train_s']:.2f}, wall ratio {r['wall_s'] / a['wall_s']:.2f}")
+
+
+def warm_start(args: argparse.Namespace) -> None:
+    out = Path(args.out)
+    shutil.rmtree(out / "warm_start", ignore_errors=True)
+    res: dict = {"versions": versions(), "settings": vars(args), "runs": []}
+    for keep in ("1", "0"):
+        cache = out / "warm_start" / f"cache_keep{keep}"
+        for i, start in enumerate(("cold", "warm", "warm")):
+            d = out / "warm_start" / f"keep{keep}_{i}"
+            cmd = [sys.executable, __file__, "--only-a", "--cache", str(cache), "--out", str(d), "--preset",
+                   args.preset, "--steps", str(args.steps), *[f"--set={kv}" for kv in args.set]]
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, env={**os.environ, "REFORMA_JAX_KEEP_TRACED": keep})
+            wall = time.perf_counter() - t0
+            a = json.loads((d / "bench_train.json").read_text())["runs"]["hover_1seed_eval"]
+            hit = next((e for e in a["evals"] if e["return_per_seed"][0] >= 0.88), None)
+            res["runs"].append({"traced_programs_kept": keep == "1", "cache": start, "process_wall_s": wall,
+                                "compile_s": a["compile_s"], "train_s": a["train_s"], "run_wall_s": a["wall_s"],
+                                "to_0.88_s": hit["train_s"] if hit else None,
+                                "return": a["normalized_return_per_seed"][0]})
+            (out / "bench_warm_start.json").write_text(json.dumps(res, indent=2))
+    print(f"\ndevice: {jax.devices()[0].device_kind}; jax {jax.__version__}; preset {args.preset}; "
+          f"{int(args.steps):,} env steps")
+    print("| traced programs kept | cache | compile s | compile + training to 0.88 s | run wall s | process wall s | "
+          "return |")
+    print("|---|---|---|---|---|---|---|")
+    for r in res["runs"]:
+        to = f"{r['to_0.88_s']:.1f}" if r["to_0.88_s"] is not None else "not reached"
+        print(f"| {'yes' if r['traced_programs_kept'] else 'no'} | {r['cache']} | {r['compile_s']:.2f} | {to} | "
+              f"{r['run_wall_s']:.1f} | {r['process_wall_s']:.1f} | {r['return']!r} |")
 
 
 if __name__ == "__main__":

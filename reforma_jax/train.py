@@ -32,12 +32,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from reforma_jax import callbacks as cb
-from reforma_jax import checkpoint, methods, prng, rundir, runlog, tasks
+from reforma_jax import checkpoint, methods, prng, rundir, runlog, tasks, xla_cache
 from reforma_jax import policy as pol
 from reforma_jax import sharding as shd
 from reforma_jax.config import PRESETS, TrainConfig, auto_preset, build_config, parse_value
 from reforma_jax.rl import herd, networks, ppo, rma, rollout
 from reforma_jax.runlog import versions
+from reforma_jax.sim import quadrotor
 from reforma_jax.sim.params import PRIV_DIM
 from reforma_jax.tasks import history
 from reforma_jax.treeutil import index, stack
@@ -263,10 +264,16 @@ def _compiled(program: Trainer, carry: Any, eval_keys: jax.Array | None = None) 
             c, m = vchunk(c)
             return jax.lax.with_sharding_constraint(c, shardings), m
 
-        compiled = jax.jit(chunk, donate_argnums=0).lower(carry).compile()
-        evaluate = jax.jit(jax.vmap(program.evaluate, in_axes=(0, None), spmd_axis_name=shd.SEEDS))
-        if eval_keys is not None:
-            evaluate = evaluate.lower(carry, eval_keys).compile()
+        what = {"config": program.cfg.to_dict(), "mesh": dict(program.mesh.shape)}
+        files = (quadrotor.ASSET,)
+        compiled = xla_cache.compile_program(chunk, (carry,), key=what, donate_argnums=(0,), name="chunk",
+                                             extra_files=files)
+        evaluate = jax.vmap(program.evaluate, in_axes=(0, None), spmd_axis_name=shd.SEEDS)
+        if eval_keys is None:
+            evaluate = jax.jit(evaluate)
+        else:
+            evaluate = xla_cache.compile_program(evaluate, (carry, eval_keys), key=what, name="evaluate",
+                                                 extra_files=files)
         program.compiled[key] = (compiled, evaluate)
     return (*program.compiled[key], time.perf_counter() - t0)
 
@@ -550,6 +557,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--process-id", type=int, default=None, help="with --distributed: this process's index")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars (tensorboardX)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-cache", action="store_true",
+                   help="no persistent compilation cache (default: on, in $REFORMA_JAX_XLA_CACHE or "
+                        "~/.cache/reforma_jax/xla, with the traced programs: a repeated run neither traces nor "
+                        "compiles)")
     return p
 
 
@@ -617,6 +628,8 @@ def main(argv: list[str] | None = None) -> int:
         mesh = shd.make_mesh(cfg, args.devices)
     except ValueError as e:
         parser.error(str(e))
+    if not args.no_cache:
+        xla_cache.enable()
     procs = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
     say = functools.partial(print, flush=True) if shd.is_primary() else lambda *a, **k: None
     say(f"reforma_jax: {cfg.task} / {cfg.method} / {cfg.controller}: {cfg.seeds} seed(s) x {cfg.num_envs} envs, "

@@ -1,12 +1,26 @@
 """The persistent XLA compilation cache: a program compiled once (same shapes, same jax) loads from disk in later
-processes instead of compiling again. On by default in `reproduce` (`--no-cache` turns it off)."""
+processes instead of compiling again; and the traced programs kept beside it (`compile_program`, `KeptJit`), so that
+a later process neither traces nor lowers them either. On by default in `reproduce` and `train` (`--no-cache` turns
+both off)."""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import pickle
+import re
+import sys
+import sysconfig
+import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
+import numpy as np
+
+from reforma_jax import runlog
 
 
 def default_dir() -> Path:
@@ -26,3 +40,163 @@ def enable(path: str | Path | None = None, min_compile_s: float = 1.0) -> Path:
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_s)
     return path
+
+
+# --- traced programs -------------------------------------------------------------------------------------------------
+# With the XLA cache warm, a process still traces and lowers each program before the cache can answer: for the
+# training chunk that is most of a warm start (BENCHMARKS "PPO training speed"). `compile_program` keeps the traced
+# program too (jax.export's serialized StableHLO, in <cache dir>/exported/), keyed by everything that traced it: the
+# caller's key (the run's config), the source of the loaded modules that are not installed libraries (this package,
+# a user's methods) and the MJCF, the versions, the backend and device kind, the argument shapes and tree, and jax's
+# config. A program is always run through its exported form, found or just
+# made, so a run computes the same numbers whether the file was there or not.
+_CODE_DIGEST: dict[frozenset[str], str] = {}
+
+
+def _library_dirs() -> tuple[str, ...]:
+    paths = sysconfig.get_paths()
+    return tuple(str(Path(paths[k]).resolve()) for k in ("stdlib", "platstdlib", "purelib", "platlib"))
+
+
+def _code_digest(extra_files: tuple[str | Path, ...]) -> str:
+    """sha256 over this package's source, that of every loaded module outside the Python installation's library
+    folders (a user's own methods and scripts: whatever a traced function may come from; installed libraries count
+    by their versions) and `extra_files` (memoized per set of files)."""
+    lib = _library_dirs()
+    files = {str(Path(f).resolve()) for m in list(sys.modules.values())
+             if isinstance(f := getattr(m, "__file__", None), str) and f.endswith(".py")}
+    files = {f for f in files if not f.startswith(lib)}
+    files |= {str(f) for f in Path(__file__).resolve().parent.rglob("*.py")}  # all of this package, loaded or not
+    files = frozenset(files | {str(Path(f).resolve()) for f in extra_files})
+    if files not in _CODE_DIGEST:
+        h = hashlib.sha256()
+        for f in sorted(files):
+            h.update(Path(f).name.encode())
+            h.update(Path(f).read_bytes() if Path(f).is_file() else b"")
+        _CODE_DIGEST[files] = h.hexdigest()
+    return _CODE_DIGEST[files]
+
+
+def _interactive() -> bool:
+    """A notebook or a REPL: functions defined there have no source file to key a kept program by."""
+    return getattr(sys.modules.get("__main__"), "__file__", None) is None
+
+
+def _traced_config() -> list[tuple[str, str]]:
+    """jax's config as it can bear on tracing: all of it but the caches' and the logs' own settings (a process
+    that logs compiles, or keeps smaller programs, traces the same program)."""
+    return sorted((k, repr(v)) for k, v in jax.config.values.items() if "cache" not in k
+                  and not k.startswith(("jax_log", "jax_debug_log")))
+
+
+def _exported_dir() -> Path | None:
+    d = jax.config.jax_compilation_cache_dir
+    return Path(d) / "exported" if d else None
+
+
+def _out_recipe(out_tree: Any, arg_trees: list[Any]) -> list[Any] | None:
+    """How to rebuild the output tree at load time without tracing: each element of a tuple output is either the
+    tree of one of the arguments (a carry in, a carry out) or a tree that pickles (dicts, lists, leaves). None where
+    neither holds: such a program is compiled as before, not kept."""
+    parts = jax.tree_util.treedef_children(out_tree)
+    is_tuple = bool(parts) and jax.tree_util.treedef_tuple(parts) == out_tree
+    recipe: list[Any] = [("tuple", len(parts))] if is_tuple else []
+    for t in parts if is_tuple else [out_tree]:
+        if t in arg_trees:
+            recipe.append(("arg", arg_trees.index(t)))
+            continue
+        try:
+            recipe.append(("tree", pickle.dumps(t)))
+        except Exception:  # a static field that does not pickle (a function): not kept
+            return None
+    return recipe
+
+
+def _out_tree(recipe: list[Any], arg_trees: list[Any]) -> Any:
+    def one(r):
+        return arg_trees[r[1]] if r[0] == "arg" else pickle.loads(r[1])
+
+    if recipe[0][0] == "tuple":
+        return jax.tree_util.treedef_tuple([one(r) for r in recipe[1:]])
+    return one(recipe[0])
+
+
+def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, donate_argnums: tuple[int, ...] = (),
+                    name: str = "program", extra_files: tuple[str | Path, ...] = ()) -> Callable[..., Any]:
+    """`jax.jit(fn, donate_argnums=...).lower(*args).compile()`, with the traced program kept on disk beside the XLA
+    cache (see above) where one is configured, one process runs it on one device and `__main__` is a file (not a
+    notebook or a REPL). `key`: JSON-able, the caller's description of what `fn` closes over (the run's config);
+    `extra_files`: data files tracing reads (the MJCF). Returns a callable of the same arguments and output tree."""
+    folder, leaves = _exported_dir(), jax.tree.leaves(args)
+    if os.environ.get("REFORMA_JAX_KEEP_TRACED", "1") == "0":  # the XLA cache alone (bench_train.py --warm-start)
+        folder = None
+    devices = {d for x in leaves for d in getattr(x, "devices", lambda: set())()}
+    if folder is None or jax.process_count() > 1 or len(devices) > 1 or _interactive():
+        return jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+    arg_trees = [jax.tree.structure(a) for a in args]
+    in_tree = jax.tree.structure(args)
+    avals = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
+    tree = re.sub(r" at 0x[0-9a-f]+", "", str(in_tree))  # static fields' functions: their code is in the digest
+    ident = json.dumps([name, key, _code_digest(extra_files), runlog.versions(), jax.default_backend(), tree,
+                        [(a.shape, str(a.dtype)) for a in avals], _traced_config()], default=repr)
+    path = folder / f"{name}-{hashlib.sha256(ident.encode()).hexdigest()[:24]}.jaxexport"
+    exp, recipe = None, None
+    if path.is_file():
+        try:
+            stored = pickle.loads(path.read_bytes())
+            exp, recipe = jax.export.deserialize(bytearray(stored["exported"])), stored["recipe"]
+        except Exception as e:  # a truncated or foreign file: trace again and replace it
+            print(f"xla_cache: {path.name} unreadable ({type(e).__name__}); tracing again", file=sys.stderr)
+    if exp is None:
+        holder: list[Any] = []
+
+        def flat(*ls):
+            out = fn(*jax.tree.unflatten(in_tree, ls))
+            flat_out, out_def = jax.tree.flatten(out)
+            holder.append(out_def)
+            return flat_out
+
+        exp = jax.export.export(jax.jit(flat))(*avals)
+        recipe = _out_recipe(holder[0], arg_trees)
+        if recipe is None:
+            return jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+        tmp.write_bytes(pickle.dumps({"exported": bytes(exp.serialize()), "recipe": recipe, "ident": ident}))
+        os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
+    out_tree = _out_tree(recipe, arg_trees)
+    starts = np.cumsum([0] + [len(jax.tree.leaves(a)) for a in args])
+    donated = tuple(i for a in donate_argnums for i in range(starts[a], starts[a + 1]))
+    call = jax.jit(exp.call, donate_argnums=donated).lower(*leaves).compile()
+
+    def run(*a: Any) -> Any:
+        return jax.tree.unflatten(out_tree, call(*jax.tree.leaves(a)))
+
+    return run
+
+
+class KeptJit:
+    """`jax.jit(fn)` whose compiles go through `compile_program`: one compiled program per argument tree and shapes,
+    memoized in the process; `compile(*args)` (arrays or `jax.ShapeDtypeStruct`s) compiles without running, for a
+    thread that prepares the program while another runs (a caller that needs it meanwhile waits for that compile
+    instead of repeating it)."""
+
+    def __init__(self, fn: Callable[..., Any], *, key: Any, name: str, extra_files: tuple[str | Path, ...] = ()):
+        self.fn, self.key, self.name, self.extra_files = fn, key, name, extra_files
+        self._programs: dict[Any, Callable[..., Any]] = {}
+        self._locks: dict[Any, threading.Lock] = {}
+
+    def compile(self, *args: Any) -> Callable[..., Any]:
+        sig = (jax.tree.structure(args), tuple((np.shape(x), str(x.dtype)) for x in jax.tree.leaves(args)))
+        with self._locks.setdefault(sig, threading.Lock()):
+            if sig not in self._programs:
+                self._programs[sig] = compile_program(self.fn, args, key=self.key, name=self.name,
+                                                      extra_files=self.extra_files)
+        return self._programs[sig]
+
+    def __call__(self, *args: Any) -> Any:
+        return self.compile(*args)(*args)
+
+    def cache_size(self) -> int:
+        """How many programs (argument trees and shapes) this process has compiled."""
+        return len(self._programs)

@@ -2,6 +2,7 @@
 
 import dataclasses
 import functools
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -147,10 +148,11 @@ def test_one_learned_attack_over_policy_and_adversary_seeds():
                                   np.asarray(res.returns)[np.arange(2), np.asarray(res.strongest)])
     assert not np.array_equal(np.asarray(res.returns), np.asarray(res.selection))  # two episode sets
     program = attack.make_learned_attack(env, budget, 8, 8)
-    before = program._cache_size()
+    before = program.cache_size()
     again = attack.learned_attack(env, policies, 0.9, budget, jax.random.split(jax.random.PRNGKey(3), 2), score,
                                    select)
-    assert program._cache_size() == before  # α is data: no recompile
+    assert program.cache_size() == before == 1  # α is data: no recompile
+    assert list((Path(jax.config.jax_compilation_cache_dir) / "exported").glob("attack-*.jaxexport"))  # kept
     assert not np.array_equal(np.asarray(again.returns), np.asarray(res.returns))
 
 
@@ -199,7 +201,7 @@ def test_more_adversaries_where_their_spread_exceeds_the_limit():
     spread = np.std(np.asarray(base.selection), axis=1)
     assert spread.min() > 0  # untrained adversaries differ: the limits below split the two policies
     program = attack.make_learned_attack(env, dataclasses.replace(one, rounds=3), 8, 8)  # one program per shape
-    before = program._cache_size()
+    before = program.cache_size()
 
     never = attack.learned_attack(env, policies, 0.5, dataclasses.replace(one, rounds=3, spread_limit=1.0), roots,
                                   score, select)
@@ -208,7 +210,7 @@ def test_more_adversaries_where_their_spread_exceeds_the_limit():
                                    score, select)
     assert always.returns.shape == (2, 9) and np.asarray(always.valid).all()
     np.testing.assert_array_equal(np.asarray(always.returns)[:, :3], np.asarray(base.returns))  # round 0 unchanged
-    assert program._cache_size() == before  # every round is the one program
+    assert program.cache_size() == before  # every round is the one program
     np.testing.assert_array_equal(np.asarray(always.strongest), np.argmin(np.asarray(always.selection), axis=1))
 
     limit = float(spread.mean())  # one policy above the limit, the other below

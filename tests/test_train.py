@@ -117,7 +117,8 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(tmp_path):
 # --- learning -------------------------------------------------------------------------------------------------
 def test_tiny_hover_run_learns(tmp_path):
     """A small CPU run of 2 seeds (the CLI, in a subprocess) lifts the deterministic normalized return above the
-    untrained policies', compared on the same evaluation episodes.
+    untrained policies', compared on the same evaluation episodes; the CLI's persistent cache keeps its traced
+    programs.
 
     Margin, measured with this config (2-core AMD EPYC, jax 0.10.2, mujoco 4.2.0; `--seeds 8`): the gain over the
     untrained policy of each seed after 0.8M env steps was 0.056–0.126 (mean 0.090, sd 0.026), and 0.038–0.169 over
@@ -139,8 +140,12 @@ def test_tiny_hover_run_learns(tmp_path):
     cmd = [sys.executable, "-m", "reforma_jax.train", "hover", "--method", "ppo", "--preset", "tiny", "--num-envs",
            "128", "--steps", "800000", "--seeds", "2", "--out", str(tmp_path / "learn"), "--no-progress",
            *[a for k, v in sets.items() for a in ("--set", f"{k}={v}")]]
-    p = subprocess.run(cmd, env={**os.environ, "XLA_FLAGS": flags}, capture_output=True, text=True, timeout=900)
+    cache = tmp_path / "xla"  # the CLI's persistent cache, on by default
+    p = subprocess.run(cmd, env={**os.environ, "XLA_FLAGS": flags, "REFORMA_JAX_XLA_CACHE": str(cache)},
+                       capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    kept = sorted(f.name.split("-")[0] for f in (cache / "exported").glob("*.jaxexport"))
+    assert kept == ["chunk", "evaluate"], kept  # the traced programs kept beside the compiled ones
     s = json.loads((tmp_path / "learn" / "summary.json").read_text())
     assert json.loads((tmp_path / "learn" / "config.json").read_text()) == cfg.to_dict()  # the same run as `cfg`
     gain = np.asarray(s["normalized_return_per_seed"]) - untrained

@@ -16,9 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from reforma_jax import policy as pol
-from reforma_jax import prng, tasks
+from reforma_jax import prng, tasks, xla_cache
 from reforma_jax.rl import herd, networks, ppo, rollout
 from reforma_jax.rl.networks import ACParams
+from reforma_jax.sim import quadrotor
 from reforma_jax.sim.params import PRIV_DIM
 from reforma_jax.treeutil import index, stack
 
@@ -211,7 +212,9 @@ def _round_program(env: tasks.Env, budget: AttackBudget, score_episodes: int, se
         return AttackResult(adversaries=params, returns=score, selection=select,
                             strongest=jnp.argmin(select, axis=1), valid=jnp.ones(score.shape, bool))
 
-    return jax.jit(attack)
+    key = {"task": dataclasses.asdict(env.cfg), "budget": dataclasses.asdict(budget), "score_episodes": score_episodes,
+           "select_episodes": select_episodes}
+    return xla_cache.KeptJit(attack, key=key, name="attack", extra_files=(quadrotor.ASSET,))
 
 
 def _spread(selection: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -260,9 +263,9 @@ def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: A
 def compile_ahead(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, score_keys: jax.Array,
                   select_keys: jax.Array | None = None, n_policies: int | None = None) -> None:
     """Compile the first round of `learned_attack` with these arguments for their shapes, without running it: the
-    persistent compilation cache keeps the program for the call that runs it (reproduce compiles the next
-    evaluation's attacks while one runs). A later round against fewer policies is another shape: `n_policies`
-    compiles the round for that many of `policies` instead."""
+    round program (`xla_cache.KeptJit`) keeps it for the call that runs it, and the persistent compilation cache for
+    later processes (reproduce compiles the next evaluation's attacks while one runs). A later round against fewer
+    policies is another shape: `n_policies` compiles the round for that many of `policies` instead."""
     budget, program, sel = _round_setup(env, alpha, budget, score_keys, select_keys)
     if n_policies is not None:
         policies = index(policies, np.arange(n_policies))
@@ -270,7 +273,7 @@ def compile_ahead(env: tasks.Env, policies: pol.Policy, alpha: float, budget: At
     one = jax.eval_shape(lambda k: fresh_adversaries(k, budget.seeds, budget.ppo), key)
     fresh = jax.tree.map(lambda x: jax.ShapeDtypeStruct((S,) + x.shape, x.dtype), one)
     keys = jax.ShapeDtypeStruct((S, budget.seeds) + key.shape, key.dtype)
-    program.lower(policies, fresh, keys, score_keys, sel, jnp.float32(alpha)).compile()
+    program.compile(policies, fresh, keys, score_keys, sel, jnp.float32(alpha))
 
 
 def merge_rounds(res: AttackResult, new: AttackResult, more: np.ndarray) -> AttackResult:

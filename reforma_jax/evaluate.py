@@ -33,12 +33,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import checkpoint, prng, rundir, tasks
+from reforma_jax import checkpoint, prng, rundir, tasks, xla_cache
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
 from reforma_jax.policy import Policy, act_fn, fingerprint, load_policy
 from reforma_jax.rl import attack, rollout
 from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.runlog import check_writable, write_json
+from reforma_jax.sim import quadrotor
 from reforma_jax.store import Store, default_root
 from reforma_jax.tasks.oracle import episode_oracle
 from reforma_jax.treeutil import index, stack
@@ -83,8 +84,10 @@ def _clean_programs(env: tasks.Env, episodes: int, seed: int):
     """The evaluation env, its common episodes and the jitted, seed-vmapped clean evaluation (memoized per env: every
     run of a table reuses them, and the disturbance is data, so no condition recompiles)."""
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)  # common random numbers for every method
-    clean = jax.jit(jax.vmap(lambda p, d: jnp.mean(rollout.episode_returns(env, act_fn(p), keys, d)),
-                             in_axes=(0, None)))
+    clean = xla_cache.KeptJit(jax.vmap(lambda p, d: jnp.mean(rollout.episode_returns(env, act_fn(p), keys, d)),
+                                       in_axes=(0, None)),
+                              key={"task": dataclasses.asdict(env.cfg), "episodes": episodes, "seed": seed},
+                              name="clean", extra_files=(quadrotor.ASSET,))
     return env, keys, clean
 
 
@@ -153,14 +156,14 @@ def prepare_evaluation(task_cfg: tasks.TaskConfig, policies: Policy, *, episodes
                        budget: AttackBudget = DEFAULT_BUDGET) -> None:
     """Compile the programs that `evaluate_policies` with these arguments runs, without running them: the clean
     evaluation (every fixed condition is data to it) and the first attack round of each distinct budget among
-    `learned` (`attack.compile_ahead`). They land in the persistent compilation cache (`xla_cache`), from which the
-    evaluation's own calls load them; without a cache this does nothing. reproduce calls it in a thread while the
-    unit before runs."""
+    `learned` (`attack.compile_ahead`). Their programs keep them (`xla_cache.KeptJit`) for the evaluation's own
+    calls, and the persistent compilation cache for later processes; without a cache this does nothing. reproduce
+    calls it in a thread while the unit before runs."""
     if not jax.config.jax_compilation_cache_dir:
         return
     env, keys, clean = _programs(task_cfg, policies.history_len, episodes, seed)
     if fixed:
-        clean.lower(policies, tasks.Disturbance.parse(fixed[0])).compile()
+        clean.compile(policies, tasks.Disturbance.parse(fixed[0]))
     for alpha in _budget_shapes(learned, budget).values():
         attack.compile_ahead(env, policies, alpha, budget, keys, selection_keys(seed, budget))
 

@@ -78,8 +78,8 @@ def _code_digest(extra_files: tuple[str | Path, ...]) -> str:
 
 
 def _interactive() -> bool:
-    """A notebook or a REPL: functions defined there have no source file to key a kept program by."""
-    return getattr(sys.modules.get("__main__"), "__file__", None) is None
+    """A notebook, IPython or the REPL: functions defined there have no source file to key a kept program by."""
+    return hasattr(sys, "ps1") or "IPython" in sys.modules or "ipykernel" in sys.modules
 
 
 def _traced_config() -> list[tuple[str, str]]:
@@ -124,15 +124,16 @@ def _out_tree(recipe: list[Any], arg_trees: list[Any]) -> Any:
 def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, donate_argnums: tuple[int, ...] = (),
                     name: str = "program", extra_files: tuple[str | Path, ...] = ()) -> Callable[..., Any]:
     """`jax.jit(fn, donate_argnums=...).lower(*args).compile()`, with the traced program kept on disk beside the XLA
-    cache (see above) where one is configured, one process runs it on one device and `__main__` is a file (not a
-    notebook or a REPL). `key`: JSON-able, the caller's description of what `fn` closes over (the run's config);
-    `extra_files`: data files tracing reads (the MJCF). Returns a callable of the same arguments and output tree."""
+    cache (see above) where one is configured, one process runs it on one device and it is not traced from a
+    notebook, IPython or the REPL. `key`: JSON-able, the caller's description of what `fn` closes over (the run's
+    config); `extra_files`: data files tracing reads (the MJCF). Returns a callable of the same arguments and output
+    tree; its `kept` says whether it runs the kept program (False: compiled as before)."""
     folder, leaves = _exported_dir(), jax.tree.leaves(args)
     if os.environ.get("REFORMA_JAX_KEEP_TRACED", "1") == "0":  # the XLA cache alone (bench_train.py --warm-start)
         folder = None
     devices = {d for x in leaves for d in getattr(x, "devices", lambda: set())()}
     if folder is None or jax.process_count() > 1 or len(devices) > 1 or _interactive():
-        return jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+        return _not_kept(jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile())
     arg_trees = [jax.tree.structure(a) for a in args]
     in_tree = jax.tree.structure(args)
     avals = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
@@ -159,7 +160,7 @@ def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, 
         exp = jax.export.export(jax.jit(flat))(*avals)
         recipe = _out_recipe(holder[0], arg_trees)
         if recipe is None:
-            return jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+            return _not_kept(jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile())
         folder.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
         tmp.write_bytes(pickle.dumps({"exported": bytes(exp.serialize()), "recipe": recipe, "ident": ident}))
@@ -172,6 +173,15 @@ def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, 
     def run(*a: Any) -> Any:
         return jax.tree.unflatten(out_tree, call(*jax.tree.leaves(a)))
 
+    run.kept = True  # type: ignore[attr-defined]
+    return run
+
+
+def _not_kept(compiled: Any) -> Callable[..., Any]:
+    def run(*a: Any) -> Any:
+        return compiled(*a)
+
+    run.kept = False  # type: ignore[attr-defined]
     return run
 
 

@@ -10,6 +10,11 @@ import tempfile
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), "--xla_backend_optimization_level=0",
                                     "--xla_llvm_disable_expensive_passes=true"]).strip()
 
+# The suite starts cold, where keeping the traced programs (reforma_jax/xla_cache.py) costs each program its export
+# (the tiny plan of test_reproduce: 463 s with them against 365 s in the run before, on 2 cores); the tests of that
+# feature turn it on for themselves. Subprocesses inherit this.
+os.environ.setdefault("REFORMA_JAX_KEEP_TRACED", "0")
+
 import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir",

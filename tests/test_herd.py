@@ -2,14 +2,13 @@
 
 import dataclasses
 import functools
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reforma_jax import tasks, train
+from reforma_jax import tasks, train, xla_cache
 from reforma_jax.config import build_config
 from reforma_jax.policy import Policy
 from reforma_jax.rl import attack, herd, networks, ppo, rollout
@@ -152,7 +151,7 @@ def test_one_learned_attack_over_policy_and_adversary_seeds():
     again = attack.learned_attack(env, policies, 0.9, budget, jax.random.split(jax.random.PRNGKey(3), 2), score,
                                    select)
     assert program.cache_size() == before == 1  # α is data: no recompile
-    assert list((Path(jax.config.jax_compilation_cache_dir) / "exported").glob("attack-*.jaxexport"))  # kept
+    assert xla_cache._out_recipe(jax.tree.structure(res), []) is not None  # an attack's result tree can be kept
     assert not np.array_equal(np.asarray(again.returns), np.asarray(res.returns))
 
 

@@ -141,7 +141,8 @@ def test_tiny_hover_run_learns(tmp_path):
            "128", "--steps", "800000", "--seeds", "2", "--out", str(tmp_path / "learn"), "--no-progress",
            *[a for k, v in sets.items() for a in ("--set", f"{k}={v}")]]
     cache = tmp_path / "xla"  # the CLI's persistent cache, on by default
-    p = subprocess.run(cmd, env={**os.environ, "XLA_FLAGS": flags, "REFORMA_JAX_XLA_CACHE": str(cache)},
+    p = subprocess.run(cmd, env={**os.environ, "XLA_FLAGS": flags, "REFORMA_JAX_XLA_CACHE": str(cache),
+                                 "REFORMA_JAX_KEEP_TRACED": "1"},  # the CLI's default (the suite turns it off)
                        capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     kept = sorted(f.name.split("-")[0] for f in (cache / "exported").glob("*.jaxexport"))

@@ -8,6 +8,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from reforma_jax import xla_cache
 
@@ -28,6 +29,11 @@ def step(c: Carry, k: jax.Array) -> tuple[Carry, dict[str, jax.Array]]:
     return c.replace(x=y, n=c.n + 1), {"mean": jnp.mean(y), "all": y}
 
 
+@pytest.fixture(autouse=True)
+def keep_traced(monkeypatch):
+    monkeypatch.setenv("REFORMA_JAX_KEEP_TRACED", "1")  # the suite runs with it off (conftest.py)
+
+
 def _files(tag: str) -> set[Path]:
     return set((Path(jax.config.jax_compilation_cache_dir) / "exported").glob(f"{tag}-*.jaxexport"))
 
@@ -39,7 +45,7 @@ def test_a_kept_program_loads_without_tracing_and_computes_the_same(capsys):
     TRACES.clear()
 
     first = xla_cache.compile_program(step, (c, k), key={"run": 1}, name=tag)
-    assert len(TRACES) == 1 and len(_files(tag)) == 1
+    assert len(TRACES) == 1 and len(_files(tag)) == 1 and first.kept
     again = xla_cache.compile_program(step, (c, k), key={"run": 1}, name=tag)
     assert len(TRACES) == 1  # loaded from the file: step's Python did not run
     for f in (first, again):
@@ -69,7 +75,7 @@ def test_a_donated_carry_is_donated():
 
 def test_a_changed_user_module_or_a_notebook_is_not_served_a_kept_program(tmp_path, monkeypatch):
     """The source of loaded modules outside the installed libraries keys a kept program (a user's method edited
-    between two processes is traced again); in a notebook or a REPL (`__main__` has no file) nothing is kept."""
+    between two processes is traced again); from a notebook, IPython or the REPL nothing is kept."""
     tag = f"test-{np.random.default_rng().integers(1 << 30)}"
     mod = tmp_path / f"user_method_{tag.replace('-', '_')}.py"
     mod.write_text("import jax.numpy as jnp\n\ndef f(x):\n    return jnp.sin(x)\n")
@@ -82,7 +88,10 @@ def test_a_changed_user_module_or_a_notebook_is_not_served_a_kept_program(tmp_pa
     xla_cache.compile_program(user.f, (x,), key=None, name=tag)
     assert len(_files(tag)) == 2
 
-    monkeypatch.setitem(sys.modules, "__main__", type(sys)("__main__"))  # a notebook kernel's: no __file__
+    monkeypatch.setattr(sys, "ps1", ">>> ", raising=False)  # the REPL's prompt
     y = jnp.linspace(0, 1, 5)  # a shape not kept yet
     f = xla_cache.compile_program(user.f, (y,), key=None, name=tag)
-    assert len(_files(tag)) == 2 and np.allclose(f(y), np.sin(np.asarray(y)))
+    assert len(_files(tag)) == 2 and not f.kept and np.allclose(f(y), np.sin(np.asarray(y)))
+    monkeypatch.setenv("REFORMA_JAX_KEEP_TRACED", "0")
+    monkeypatch.delattr(sys, "ps1")
+    assert not xla_cache.compile_program(user.f, (y,), key=None, name=tag).kept and len(_files(tag)) == 2

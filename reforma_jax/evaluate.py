@@ -39,7 +39,6 @@ from reforma_jax.policy import Policy, act_fn, fingerprint, load_policy
 from reforma_jax.rl import attack, rollout
 from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.runlog import check_writable, write_json
-from reforma_jax.sim import quadrotor
 from reforma_jax.store import Store, default_root
 from reforma_jax.tasks.oracle import episode_oracle
 from reforma_jax.treeutil import index, stack
@@ -87,7 +86,7 @@ def _clean_programs(env: tasks.Env, episodes: int, seed: int):
     clean = xla_cache.KeptJit(jax.vmap(lambda p, d: jnp.mean(rollout.episode_returns(env, act_fn(p), keys, d)),
                                        in_axes=(0, None)),
                               key={"task": dataclasses.asdict(env.cfg), "episodes": episodes, "seed": seed},
-                              name="clean", extra_files=(quadrotor.ASSET,))
+                              name="clean")
     return env, keys, clean
 
 

@@ -38,7 +38,6 @@ from reforma_jax import sharding as shd
 from reforma_jax.config import PRESETS, TrainConfig, auto_preset, build_config, parse_value
 from reforma_jax.rl import herd, networks, ppo, rma, rollout
 from reforma_jax.runlog import versions
-from reforma_jax.sim import quadrotor
 from reforma_jax.sim.params import PRIV_DIM
 from reforma_jax.tasks import history
 from reforma_jax.treeutil import index, stack
@@ -265,15 +264,12 @@ def _compiled(program: Trainer, carry: Any, eval_keys: jax.Array | None = None) 
             return jax.lax.with_sharding_constraint(c, shardings), m
 
         what = {"config": program.cfg.to_dict(), "mesh": dict(program.mesh.shape)}
-        files = (quadrotor.ASSET,)
-        compiled = xla_cache.compile_program(chunk, (carry,), key=what, donate_argnums=(0,), name="chunk",
-                                             extra_files=files)
+        compiled = xla_cache.compile_program(chunk, (carry,), key=what, donate_argnums=(0,), name="chunk")
         evaluate = jax.vmap(program.evaluate, in_axes=(0, None), spmd_axis_name=shd.SEEDS)
         if eval_keys is None:
             evaluate = jax.jit(evaluate)
         else:
-            evaluate = xla_cache.compile_program(evaluate, (carry, eval_keys), key=what, name="evaluate",
-                                                 extra_files=files)
+            evaluate = xla_cache.compile_program(evaluate, (carry, eval_keys), key=what, name="evaluate")
         program.compiled[key] = (compiled, evaluate)
     return (*program.compiled[key], time.perf_counter() - t0)
 

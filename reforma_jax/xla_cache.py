@@ -48,8 +48,8 @@ def enable(path: str | Path | None = None, min_compile_s: float = 1.0) -> Path:
 # program too (jax.export's serialized StableHLO, in <cache dir>/exported/), keyed by everything that traced it: the
 # caller's key (the run's config), the source of the loaded modules that are not installed libraries (this package,
 # a user's methods) and the MJCF, the versions, the backend and device kind, the argument shapes and tree, and jax's
-# config. A program is always run through its exported form, found or just
-# made, so a run computes the same numbers whether the file was there or not.
+# config. A program is always run through its exported form, found or just made, so a run computes the same numbers
+# whether the file was there or not.
 _CODE_DIGEST: dict[frozenset[str], str] = {}
 
 
@@ -58,16 +58,18 @@ def _library_dirs() -> tuple[str, ...]:
     return tuple(str(Path(paths[k]).resolve()) for k in ("stdlib", "platstdlib", "purelib", "platlib"))
 
 
-def _code_digest(extra_files: tuple[str | Path, ...]) -> str:
-    """sha256 over this package's source, that of every loaded module outside the Python installation's library
-    folders (a user's own methods and scripts: whatever a traced function may come from; installed libraries count
-    by their versions) and `extra_files` (memoized per set of files)."""
+def _code_digest() -> str:
+    """sha256 over this package's source and MJCF, and the source of every loaded module outside the Python
+    installation's library folders (a user's own methods and scripts: whatever a traced function may come from;
+    installed libraries count by their versions); memoized per set of files."""
+    from reforma_jax.sim.quadrotor import ASSET  # the model every env loads (sim imports nothing from here)
+
     lib = _library_dirs()
     files = {str(Path(f).resolve()) for m in list(sys.modules.values())
              if isinstance(f := getattr(m, "__file__", None), str) and f.endswith(".py")}
     files = {f for f in files if not f.startswith(lib)}
     files |= {str(f) for f in Path(__file__).resolve().parent.rglob("*.py")}  # all of this package, loaded or not
-    files = frozenset(files | {str(Path(f).resolve()) for f in extra_files})
+    files = frozenset(files | {str(Path(ASSET).resolve())})
     if files not in _CODE_DIGEST:
         h = hashlib.sha256()
         for f in sorted(files):
@@ -122,23 +124,33 @@ def _out_tree(recipe: list[Any], arg_trees: list[Any]) -> Any:
 
 
 def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, donate_argnums: tuple[int, ...] = (),
-                    name: str = "program", extra_files: tuple[str | Path, ...] = ()) -> Callable[..., Any]:
+                    name: str = "program") -> Callable[..., Any]:
     """`jax.jit(fn, donate_argnums=...).lower(*args).compile()`, with the traced program kept on disk beside the XLA
     cache (see above) where one is configured, one process runs it on one device and it is not traced from a
     notebook, IPython or the REPL. `key`: JSON-able, the caller's description of what `fn` closes over (the run's
-    config); `extra_files`: data files tracing reads (the MJCF). Returns a callable of the same arguments and output
-    tree; its `kept` says whether it runs the kept program (False: compiled as before)."""
+    config). Returns a callable of the same arguments and output tree; its `kept` says whether it runs the kept
+    program (False: compiled as before)."""
     folder, leaves = _exported_dir(), jax.tree.leaves(args)
     if os.environ.get("REFORMA_JAX_KEEP_TRACED", "1") == "0":  # the XLA cache alone (bench_train.py --warm-start)
         folder = None
     devices = {d for x in leaves for d in getattr(x, "devices", lambda: set())()}
+
+    def as_before() -> Callable[..., Any]:
+        compiled = jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+
+        def run(*a: Any) -> Any:
+            return compiled(*a)
+
+        run.kept = False  # type: ignore[attr-defined]
+        return run
+
     if folder is None or jax.process_count() > 1 or len(devices) > 1 or _interactive():
-        return _not_kept(jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile())
+        return as_before()
     arg_trees = [jax.tree.structure(a) for a in args]
     in_tree = jax.tree.structure(args)
     avals = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
     tree = re.sub(r" at 0x[0-9a-f]+", "", str(in_tree))  # static fields' functions: their code is in the digest
-    ident = json.dumps([name, key, _code_digest(extra_files), runlog.versions(), jax.default_backend(), tree,
+    ident = json.dumps([name, key, _code_digest(), runlog.versions(), jax.default_backend(), tree,
                         [(a.shape, str(a.dtype)) for a in avals], _traced_config()], default=repr)
     path = folder / f"{name}-{hashlib.sha256(ident.encode()).hexdigest()[:24]}.jaxexport"
     exp, recipe = None, None
@@ -160,7 +172,7 @@ def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, 
         exp = jax.export.export(jax.jit(flat))(*avals)
         recipe = _out_recipe(holder[0], arg_trees)
         if recipe is None:
-            return _not_kept(jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile())
+            return as_before()
         folder.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
         tmp.write_bytes(pickle.dumps({"exported": bytes(exp.serialize()), "recipe": recipe, "ident": ident}))
@@ -177,13 +189,6 @@ def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, 
     return run
 
 
-def _not_kept(compiled: Any) -> Callable[..., Any]:
-    def run(*a: Any) -> Any:
-        return compiled(*a)
-
-    run.kept = False  # type: ignore[attr-defined]
-    return run
-
 
 class KeptJit:
     """`jax.jit(fn)` whose compiles go through `compile_program`: one compiled program per argument tree and shapes,
@@ -191,8 +196,8 @@ class KeptJit:
     thread that prepares the program while another runs (a caller that needs it meanwhile waits for that compile
     instead of repeating it)."""
 
-    def __init__(self, fn: Callable[..., Any], *, key: Any, name: str, extra_files: tuple[str | Path, ...] = ()):
-        self.fn, self.key, self.name, self.extra_files = fn, key, name, extra_files
+    def __init__(self, fn: Callable[..., Any], *, key: Any, name: str):
+        self.fn, self.key, self.name = fn, key, name
         self._programs: dict[Any, Callable[..., Any]] = {}
         self._locks: dict[Any, threading.Lock] = {}
 
@@ -200,8 +205,7 @@ class KeptJit:
         sig = (jax.tree.structure(args), tuple((np.shape(x), str(x.dtype)) for x in jax.tree.leaves(args)))
         with self._locks.setdefault(sig, threading.Lock()):
             if sig not in self._programs:
-                self._programs[sig] = compile_program(self.fn, args, key=self.key, name=self.name,
-                                                      extra_files=self.extra_files)
+                self._programs[sig] = compile_program(self.fn, args, key=self.key, name=self.name)
         return self._programs[sig]
 
     def __call__(self, *args: Any) -> Any:

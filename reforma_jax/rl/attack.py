@@ -19,7 +19,6 @@ from reforma_jax import policy as pol
 from reforma_jax import prng, tasks, xla_cache
 from reforma_jax.rl import herd, networks, ppo, rollout
 from reforma_jax.rl.networks import ACParams
-from reforma_jax.sim import quadrotor
 from reforma_jax.sim.params import PRIV_DIM
 from reforma_jax.treeutil import index, stack
 
@@ -214,7 +213,7 @@ def _round_program(env: tasks.Env, budget: AttackBudget, score_episodes: int, se
 
     key = {"task": dataclasses.asdict(env.cfg), "budget": dataclasses.asdict(budget), "score_episodes": score_episodes,
            "select_episodes": select_episodes}
-    return xla_cache.KeptJit(attack, key=key, name="attack", extra_files=(quadrotor.ASSET,))
+    return xla_cache.KeptJit(attack, key=key, name="attack")
 
 
 def _spread(selection: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -124,6 +124,11 @@ class Env:
         self.target = jnp.asarray(cfg.target, jnp.float32)
         self.gate = G.gate_geometry() if cfg.gate else None
         self.reward_fn = REWARDS[cfg.reward]
+        # Each program of a run (training chunk, evaluation, attack, scoring) steps the env, often under vmaps and
+        # scans that batch their bodies more than once. As jitted functions, reset and step are traced once per env
+        # and argument shapes, and their batched forms are cached: the MJX step is not traced again at every use.
+        self._reset = jax.jit(self._reset_impl)
+        self._step = jax.jit(self._step_impl, static_argnames="auto_reset")
 
     # An env is its config (everything above follows from it): equal configs are one env to the memoized program
     # builders (the learned attack, the trainers), so runs of one task share their compiled programs.
@@ -135,6 +140,10 @@ class Env:
 
     # --- reset ------------------------------------------------------------------------------------------
     def reset(self, key: jax.Array) -> EnvState:
+        """A fresh episode: a drone drawn from Table I's ranges, a start, an α from `alpha_range`."""
+        return self._reset(key)
+
+    def _reset_impl(self, key: jax.Array) -> EnvState:
         cfg = self.cfg
         k_par, k_pos, k_alpha, k_next = jax.random.split(key, 4)
         params = P.sample_params(k_par, cfg.ranges if cfg.randomize else P.Ranges.nominal())
@@ -181,6 +190,10 @@ class Env:
           caller resets, as brax's AutoResetWrapper or gymnasium's disabled autoreset do). Stepping on past the
           end keeps flying the same drone, `t` counting on (truncated stays set past T_max).
         """
+        return self._step(state, action, adv_action, alpha, disturbance, auto_reset=auto_reset)
+
+    def _step_impl(self, state: EnvState, action: jax.Array, adv_action: jax.Array | None, alpha: jax.Array | None,
+                   disturbance: D.Disturbance | None, auto_reset: bool) -> EnvState:
         cfg = self.cfg
         key, k_dist = jax.random.split(state.key)
         a_p = jnp.asarray(action, jnp.float32)

@@ -755,7 +755,7 @@ def _stages(only: str | None) -> tuple[tuple[str, ...], tuple[str, ...] | None]:
         elif item in STAGES:
             stages.append(item)
         else:
-            raise ValueError(f"--only: unknown stage or artifact {item!r}; valid: {', '.join((*STAGES, *ONLY))}")
+            raise ValueError(f"--only: unknown stage or artifact {item!r}; valid: {', '.join(dict.fromkeys((*STAGES, *ONLY)))}")
     return tuple(s for s in STAGES if s in stages or s == "report"), tuple(sorted(tasks)) or None
 
 

@@ -4,8 +4,11 @@
 The result store keeps, per unit (a policy seed × condition), when and on which device it was made; this groups a
 DIR's units by run and condition and times each condition as the gap since the condition made before it. Where
 DIR/commands.jsonl (written by `python -m reforma_jax.reproduce`) says a command started in between, the gap counts
-from that command's start; without it, the first condition of a command also counts the time between commands.
-DIR/timings.json (each unit's seconds) is copied beside.
+from that command's start. Without it (a DIR made before commands were recorded), a run whose gaps add up to more
+than its unit's seconds in DIR/timings.json had a command start inside it: its longest gap is taken as that
+command's first condition and timed as the unit's seconds less its other conditions (`derived_from_unit`; one
+command start per unit is assumed, and work a stopped command lost stays in that figure). DIR/timings.json is
+copied beside.
 
     python experiments/reproduce_timeline.py DIR --task gate --controller parity --out bench/FILE.json
     python experiments/reproduce_timeline.py DIR --stage train --task gate --controller cascade --out bench/FILE.json
@@ -54,7 +57,35 @@ def runs_by_policy(out: Path, task: str, controller: str) -> dict[str, str]:
     return prints
 
 
-def timeline(out: Path, task: str, controller: str) -> dict[str, Any]:
+def _unit_seconds(timings: dict[str, float], run: str) -> float | None:
+    name = f"evaluate/{run.rsplit('-', 1)[0]}"  # a run dir is <controller>-<task>-<method>-<digest>
+    return timings.get(name, timings.get(name + ":partial"))
+
+
+def _split_by_units(runs: dict[str, dict[str, Any]], timings: dict[str, float]) -> None:
+    """Where no recorded command start falls inside a run and its gaps exceed its unit's seconds, its longest gap spans
+    the time between two commands; time that condition as the unit's seconds less the others' (so too the DIR's very
+    first condition, which has no gap)."""
+    for run, conds in runs.items():
+        if any(c.get("first_of_a_command") for c in conds.values()):  # commands.jsonl timed it
+            continue
+        unit = _unit_seconds(timings, run)
+        timed = {n: c["seconds"] for n, c in conds.items() if "seconds" in c}
+        untimed = [n for n in conds if n not in timed]  # the DIR's first condition: nothing made before it
+        if unit is not None and len(untimed) == 1 and sum(timed.values()) <= unit:
+            conds[untimed[0]].update(seconds=round(unit - sum(timed.values()), 1), first_of_a_command=True,
+                                     derived_from_unit=True)
+            continue
+        if unit is None or not timed or sum(timed.values()) <= unit + 2.0:
+            continue
+        first = max(timed, key=timed.get)
+        rest = unit - (sum(timed.values()) - timed[first])
+        if rest >= 0:
+            conds[first].update(gap_s=timed[first], seconds=round(rest, 1), first_of_a_command=True,
+                                derived_from_unit=True)
+
+
+def timeline(out: Path, task: str, controller: str, timings: dict[str, float] | None = None) -> dict[str, Any]:
     prints = runs_by_policy(out, task, controller)
     groups: dict[tuple[str, str], dict[str, Any]] = {}
     for u in Store(out / "store").units():
@@ -87,7 +118,24 @@ def timeline(out: Path, task: str, controller: str) -> dict[str, Any]:
         if not g["adversaries_per_seed"]:
             del g["adversaries_per_seed"]
         runs.setdefault(run, {})[label] = g
+    _split_by_units(runs, timings or {})
     return runs
+
+
+def _commands_for(records: list[dict[str, Any]], task: str, controller: str) -> list[dict[str, Any]]:
+    """The DIR's command records (a start with its argv, then its end) of the commands that may have made this task
+    and controller's units: their --tasks and --controllers name them, or leave them out (all)."""
+    def names(argv: list[str], flag: str) -> list[str] | None:
+        return argv[argv.index(flag) + 1].split(",") if flag in argv[:-1] else None
+
+    kept, keep = [], False
+    for r in records:
+        if "argv" in r:
+            tasks, ctrls = names(r["argv"], "--tasks"), names(r["argv"], "--controllers")
+            keep = (tasks is None or task in tasks) and (ctrls is None or controller in ctrls)
+        if keep:
+            kept.append(r)
+    return kept
 
 
 def train_record(out: Path, task: str, controller: str) -> dict[str, dict[str, Any]]:
@@ -124,20 +172,20 @@ def markdown_train(runs: dict[str, dict[str, Any]], timings: dict[str, float]) -
     return "\n".join(lines)
 
 
-def markdown(runs: dict[str, dict[str, Any]], timings: dict[str, float], commands: bool = True) -> str:
+def markdown(runs: dict[str, dict[str, Any]], timings: dict[str, float]) -> str:
     lines = ["| run | unit s | fixed conditions s | learned conditions: s (policies that took more rounds) |",
              "|---|---|---|---|"]
     for run, conds in runs.items():
-        unit = _unit(f"evaluate/{run.rsplit('-', 1)[0]}", timings)  # a run dir is <controller>-<task>-<method>-<digest>
+        unit = _unit(f"evaluate/{run.rsplit('-', 1)[0]}", timings)
         fixed = sum(c.get("seconds", 0.0) for n, c in conds.items() if not n.startswith("learned"))
         learned = [f"{n[len('learned '):]} {c.get('seconds', float('nan')):.0f}"
                    f"{'*' if c.get('first_of_a_command') else ''}"
                    f" ({sum(a > min(c['adversaries_per_seed']) for a in c['adversaries_per_seed'])})"
                    for n, c in conds.items() if n.startswith("learned")]
         lines.append(f"| {run} | {unit} | {fixed:.0f} | {', '.join(learned)} |")
-    note = ("* the first condition of a command: counted from its start" if commands else
-            "no DIR/commands.jsonl: the first condition of each command counts the time since the condition made "
-            "before it, the time between commands included")
+    note = ("* the first condition of a command: counted from its start (DIR/commands.jsonl) or, where no "
+            "recorded start falls inside the run, its unit's seconds less the unit's other conditions; a command's "
+            "first condition that neither finds counts the time since the condition made before it")
     return "\n".join(lines) + f"\n({note})"
 
 
@@ -157,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     timings = json.loads((args.dir / "timings.json").read_text()) if (args.dir / "timings.json").is_file() else {}
     timings = {k: v for k, v in timings.items() if k.startswith(f"{args.stage}/{args.controller}-{args.task}-")}
-    commands = read_jsonl(args.dir / "commands.jsonl")
+    commands = _commands_for(read_jsonl(args.dir / "commands.jsonl"), args.task, args.controller)
     versions = next((r["versions"] for r in commands if "versions" in r), None)
     if versions is None and args.versions_from is not None:
         versions = json.loads(args.versions_from.read_text())["versions"]
@@ -168,13 +216,13 @@ def main(argv: list[str] | None = None) -> int:
                               "versions": versions, "commands": commands, "timings_s": timings, "runs": runs})
         print(markdown_train(runs, timings))
         return 0
-    runs = timeline(args.dir, args.task, args.controller)
+    runs = timeline(args.dir, args.task, args.controller, timings)
     devices = sorted({d for conds in runs.values() for c in conds.values() for d in c["devices"]})
     dates = sorted({c["finished"][:10] for conds in runs.values() for c in conds.values()})
     write_json(args.out, {"artifact": args.out.stem, "command": args.command, "device": ", ".join(devices),
                           "dates": dates, "versions": versions, "commands": commands, "timings_s": timings,
                           "conditions": runs})
-    print(markdown(runs, timings, commands=bool(commands)))
+    print(markdown(runs, timings))
     return 0
 
 

@@ -304,3 +304,34 @@ def test_the_timeline_of_a_dir_times_every_condition(paper_dir, tmp_path, capsys
     assert all(r["mesh"]["device_kind"] == jax.devices()[0].device_kind for r in res["runs"].values())
     assert "| parity-hover-reforma-n-" in capsys.readouterr().out
     assert reproduce_timeline.main([str(tmp_path), "--out", str(out)]) == 2
+
+
+def test_the_timeline_times_a_command_s_first_condition_from_its_unit():
+    """A DIR made before commands were recorded: a gap that spans two commands is timed as the unit's seconds less
+    its other conditions, and so is the DIR's first condition; a run with a recorded command start is left as timed.
+    The record keeps only the commands that name the task and controller (or all of them)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    try:
+        import reproduce_timeline as rt
+    finally:
+        sys.path.pop(0)
+    runs = {"parity-gate-ppo-0123456789": {"none": {}, "noiseX": {"seconds": 2.0}, "learned α=0.4": {"seconds": 10.0}},
+            "parity-gate-rarl-0123456789": {"none": {"seconds": 1.0}, "learned α=0.4": {"seconds": 5.0},
+                                            "learned α=0.2": {"seconds": 7000.0}},
+            "parity-gate-rolah-0123456789": {"none": {"seconds": 1.0, "first_of_a_command": True},
+                                             "learned α=0.2": {"seconds": 7000.0}},
+            "parity-gate-rolah-dr-0123456789": {"none": {"seconds": 1.0}, "learned α=0.2": {"seconds": 9.0}}}
+    timings = {"evaluate/parity-gate-ppo": 15.0, "evaluate/parity-gate-rarl": 20.0, "evaluate/parity-gate-rolah": 30.0,
+               "evaluate/parity-gate-rolah-dr:partial": 10.5}
+    rt._split_by_units(runs, timings)
+    ppo, rarl, rolah, dr = runs.values()
+    assert ppo["none"] == {"seconds": 3.0, "first_of_a_command": True, "derived_from_unit": True}
+    assert rarl["learned α=0.2"] == {"seconds": 14.0, "gap_s": 7000.0, "first_of_a_command": True,
+                                     "derived_from_unit": True}
+    assert rarl["learned α=0.4"] == {"seconds": 5.0}
+    assert rolah["learned α=0.2"] == {"seconds": 7000.0}  # its command start is on record
+    assert dr == {"none": {"seconds": 1.0}, "learned α=0.2": {"seconds": 9.0}}  # within its unit: one command
+    recs = [{"start": "a", "argv": ["--out", "D", "--tasks", "gate", "--controllers", "cascade"]}, {"end": "a"},
+            {"start": "b", "argv": ["--out", "D", "--controllers", "parity"]}, {"end": "b"},
+            {"start": "c", "argv": ["--out", "D", "--tasks", "hover"]}, {"end": "c"}]
+    assert [r.get("start", r.get("end")) for r in rt._commands_for(recs, "gate", "parity")] == ["b", "b"]

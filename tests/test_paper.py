@@ -89,3 +89,35 @@ def test_the_three_questions_are_read_by_fixed_rules():
     same = [_run(m, none=[0.5, 0.5], learned=[0.4, 0.4]) for m in ("reforma", "ppo")]  # no spread: p undefined
     (q,) = paper.statistics({"runs": same, "learned_alphas": {}})["answers"]
     assert q["per_method"][0]["verdict"] == "no significant difference under attack"
+
+
+def test_table_statistics_restates_a_committed_table_with_the_corrected_tests(tmp_path):
+    """experiments/table_statistics.py on a committed Tables II–III JSON (made before the tables carried these
+    tests): the primary family's Holm p-values are the Welch p-values of the JSON's per-seed values, corrected by
+    hand here; ROLAH-DR, absent, is said to be left out; a file that is no table is a clear error."""
+    import json
+    import shutil
+    import sys
+    from pathlib import Path
+
+    from scipy import stats
+
+    root = Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(root / "experiments"))
+    try:
+        import table_statistics
+    finally:
+        sys.path.pop(0)
+    src = root / "experiments" / "results" / "tables" / "table2_hover.json"
+    shutil.copy(src, tmp_path / src.name)
+    assert table_statistics.main([str(tmp_path / src.name)]) == 0
+    text = (tmp_path / "table2_hover_statistics.md").read_text()
+    by = {r["method"]: np.asarray(r["categories"]["learned"]["per_seed"]) for r in json.loads(src.read_text())["runs"]}
+    p = {b: stats.ttest_ind(by["reforma"], by[b], equal_var=False).pvalue for b in ("ppo", "rarl", "rolah")}
+    order = sorted(p, key=p.get)
+    holm = np.maximum.accumulate([p[b] * (3 - i) for i, b in enumerate(order)])
+    for b, h in zip(order, holm, strict=True):
+        assert f"| reforma | {b} |" in text and f"| {h:.2g} |" in text, (b, h)
+    assert "not in this table: rolah-dr" in text and "*Does ā in ρ help (REFORMA vs REFORMA-n)?*" in text
+    (tmp_path / "x.json").write_text("[1, 2]")
+    assert table_statistics.main([str(tmp_path / "x.json")]) == 2

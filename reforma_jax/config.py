@@ -167,7 +167,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "gpu": dict(num_envs=4096, unroll=32, total_steps=30_000_000, iters_per_chunk=10, eval_episodes=1024,
                 adapt_steps=10_000_000,
                 ppo=dict(num_minibatches=8, num_epochs=4)),
-    # A 2-core CPU: finishes in about 15 min and still hovers (see README / BENCHMARKS.md).
+    # A 2-core CPU: REFORMA finishes in about 13 min, PPO in about 4, and both hover (BENCHMARKS.md).
     "cpu": dict(num_envs=256, unroll=32, total_steps=8_000_000, iters_per_chunk=10, eval_episodes=256,
                 adapt_steps=1_000_000, score_episodes=16,
                 ppo=dict(num_minibatches=4, num_epochs=4)),

@@ -755,7 +755,8 @@ def _stages(only: str | None) -> tuple[tuple[str, ...], tuple[str, ...] | None]:
         elif item in STAGES:
             stages.append(item)
         else:
-            raise ValueError(f"--only: unknown stage or artifact {item!r}; valid: {', '.join(dict.fromkeys((*STAGES, *ONLY)))}")
+            valid = ", ".join(dict.fromkeys((*STAGES, *ONLY)))  # fig3 / fig4 are both: each named once
+            raise ValueError(f"--only: unknown stage or artifact {item!r}; valid: {valid}")
     return tuple(s for s in STAGES if s in stages or s == "report"), tuple(sorted(tasks)) or None
 
 

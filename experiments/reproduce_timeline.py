@@ -42,15 +42,23 @@ def _label(key: dict[str, Any]) -> str:
     return key["condition"] if key["condition"] != "learned" else f"learned α={float(key['alpha']):g}"
 
 
-def runs_by_policy(out: Path, task: str, controller: str) -> dict[str, str]:
-    """{policy fingerprint: run name} for DIR's runs of this task and controller."""
-    prints = {}
+def runs_of(out: Path, task: str | None = None, controller: str | None = None) -> list[Path]:
+    """DIR's run directories (of this task and controller, where given)."""
+    runs = []
     for d in sorted((out / "runs").iterdir()):
         if not (d / "config.json").is_file():
             continue
         cfg = json.loads((d / "config.json").read_text())
-        if cfg["task"] != task or cfg["controller"] != controller:
-            continue
+        if task in (None, cfg["task"]) and controller in (None, cfg["controller"]):
+            runs.append(d)
+    return runs
+
+
+def runs_by_policy(out: Path, task: str | None = None, controller: str | None = None) -> dict[str, str]:
+    """{policy fingerprint: run name} for DIR's runs (of this task and controller, where given)."""
+    prints = {}
+    for d in runs_of(out, task, controller):
+        cfg = json.loads((d / "config.json").read_text())
         _, policies = evaluate.load_run(d)
         for i in range(cfg["seeds"]):
             prints[fingerprint(index(policies, i))] = d.name
@@ -72,8 +80,8 @@ def _split_by_units(runs: dict[str, dict[str, Any]], timings: dict[str, float]) 
         unit = _unit_seconds(timings, run)
         timed = {n: c["seconds"] for n, c in conds.items() if "seconds" in c}
         untimed = [n for n in conds if n not in timed]  # the DIR's first condition: nothing made before it
-        if unit is not None and len(untimed) == 1 and sum(timed.values()) <= unit:
-            conds[untimed[0]].update(seconds=round(unit - sum(timed.values()), 1), first_of_a_command=True,
+        if unit is not None and len(untimed) == 1 and sum(timed.values()) <= unit + 2.0:
+            conds[untimed[0]].update(seconds=round(max(0.0, unit - sum(timed.values())), 1), first_of_a_command=True,
                                      derived_from_unit=True)
             continue
         if unit is None or not timed or sum(timed.values()) <= unit + 2.0:
@@ -86,7 +94,10 @@ def _split_by_units(runs: dict[str, dict[str, Any]], timings: dict[str, float]) 
 
 
 def timeline(out: Path, task: str, controller: str, timings: dict[str, float] | None = None) -> dict[str, Any]:
-    prints = runs_by_policy(out, task, controller)
+    """This task and controller's runs → their conditions, timed over every evaluation unit of the store (a
+    command that evaluated several tasks made the others' units in between)."""
+    prints = runs_by_policy(out)
+    mine = {d.name for d in runs_of(out, task, controller)}
     groups: dict[tuple[str, str], dict[str, Any]] = {}
     for u in Store(out / "store").units():
         key = u["key"]
@@ -114,6 +125,8 @@ def timeline(out: Path, task: str, controller: str, timings: dict[str, float] | 
         before = t
     runs: dict[str, dict[str, Any]] = {}
     for (run, label), g in sorted(groups.items(), key=lambda kv: kv[1]["finished"]):
+        if run not in mine:
+            continue
         g["devices"] = sorted(g["devices"])
         if not g["adversaries_per_seed"]:
             del g["adversaries_per_seed"]
@@ -126,12 +139,21 @@ def _commands_for(records: list[dict[str, Any]], task: str, controller: str) -> 
     """The DIR's command records (a start with its argv, then its end) of the commands that may have made this task
     and controller's units: their --tasks and --controllers name them, or leave them out (all)."""
     def names(argv: list[str], flag: str) -> list[str] | None:
-        return argv[argv.index(flag) + 1].split(",") if flag in argv[:-1] else None
+        """The last value given to `flag` (as argparse takes it), `--flag v` or `--flag=v`; None if absent."""
+        got = None
+        for i, a in enumerate(argv):
+            if a == flag and i + 1 < len(argv):
+                got = argv[i + 1]
+            elif a.startswith(flag + "="):
+                got = a[len(flag) + 1:]
+        return None if got is None else [x.strip() for x in got.split(",")]
 
     kept, keep = [], False
     for r in records:
         if "argv" in r:
-            tasks, ctrls = names(r["argv"], "--tasks"), names(r["argv"], "--controllers")
+            tasks, ctrls, only = (names(r["argv"], f) for f in ("--tasks", "--controllers", "--only"))
+            if tasks is None and only and set(only) <= {"table2", "table3"}:  # these artifacts name their task
+                tasks = [{"table2": "hover", "table3": "gate"}[x] for x in only]
             keep = (tasks is None or task in tasks) and (ctrls is None or controller in ctrls)
         if keep:
             kept.append(r)

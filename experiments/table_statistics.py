@@ -7,6 +7,8 @@ made before that, whose markdown has only the uncorrected pairwise tests. It wri
 each JSON and prints it.
 
     python experiments/table_statistics.py experiments/results/tables/table2_hover.json [more JSON ...]
+
+A file that cannot be read as a table is reported and skipped; the exit status is then 2.
 """
 
 from __future__ import annotations
@@ -26,11 +28,13 @@ def statistics_file(path: Path) -> Path:
         raise ValueError(f"{path}: not a Tables II–III result (no 'runs' and 'learned_alphas')")
     methods = [r["method"] for r in res["runs"]]
     absent = [m for m in paper.PRIMARY_OTHERS if m not in methods]
-    text = (f"# {path.stem}: statistics\n\n`python experiments/table_statistics.py {path.name}` on "
+    text = (f"# {path.stem}: statistics\n\n`python experiments/table_statistics.py {path.as_posix()}` on "
             f"{datetime.date.today().isoformat()}, from the per-seed values of `{path.name}` (methods: "
             f"{', '.join(methods)}"
             + (f"; not in this table: {', '.join(absent)}, so its comparisons and question are left out" if absent
-               else "") + ").\n\n" + paper.statistics_md(paper.statistics(res)))
+               else "") + "). The primary family below is DESIGN §8's, applied after this table's uncorrected "
+            "pairwise tests (in its `.md`) had been read: declared before reading for the tables made since, not "
+            "for this one.\n\n" + paper.statistics_md(paper.statistics(res)))
     out = path.with_name(f"{path.stem}_statistics.md")
     out.write_text(text)
     return out
@@ -40,14 +44,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("tables", type=Path, nargs="+", help="Tables II–III result JSON files")
     args = ap.parse_args(argv)
+    failed = 0
     for path in args.tables:
         try:
             out = statistics_file(path)
-        except (OSError, ValueError, KeyError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            print(f"error: {path}: {type(e).__name__}: {e}", file=sys.stderr)
+            failed += 1
+            continue
         print(out.read_text())
-    return 0
+    return 2 if failed else 0
 
 
 if __name__ == "__main__":

@@ -333,5 +333,9 @@ def test_the_timeline_times_a_command_s_first_condition_from_its_unit():
     assert dr == {"none": {"seconds": 1.0}, "learned α=0.2": {"seconds": 9.0}}  # within its unit: one command
     recs = [{"start": "a", "argv": ["--out", "D", "--tasks", "gate", "--controllers", "cascade"]}, {"end": "a"},
             {"start": "b", "argv": ["--out", "D", "--controllers", "parity"]}, {"end": "b"},
-            {"start": "c", "argv": ["--out", "D", "--tasks", "hover"]}, {"end": "c"}]
-    assert [r.get("start", r.get("end")) for r in rt._commands_for(recs, "gate", "parity")] == ["b", "b"]
+            {"start": "c", "argv": ["--out", "D", "--tasks", "hover"]}, {"end": "c"},
+            {"start": "d", "argv": ["--out", "D", "--only", "table3"]}, {"end": "d"},  # Table III is gate's
+            {"start": "e", "argv": ["--out", "D", "--only", "table2"]}, {"end": "e"},
+            {"start": "f", "argv": ["--tasks=hover", "--tasks", "gate"]}, {"end": "f"}]  # the last one counts
+    kept = [r.get("start", r.get("end")) for r in rt._commands_for(recs, "gate", "parity")]
+    assert kept == ["b", "b", "d", "d", "f", "f"], kept

@@ -80,8 +80,18 @@ def _code_digest() -> str:
 
 
 def _interactive() -> bool:
-    """A notebook, IPython or the REPL: functions defined there have no source file to key a kept program by."""
-    return hasattr(sys, "ps1") or "IPython" in sys.modules or "ipykernel" in sys.modules
+    """A notebook, IPython or the REPL: functions defined there have no source file to key a kept program by.
+    IPython being imported is not enough: a script that runs notebooks through nbclient (or any library that
+    imports IPython) has no shell, and its programs are kept like any script's."""
+    if hasattr(sys, "ps1") or sys.flags.interactive:
+        return True
+    ipython = sys.modules.get("IPython")
+    if ipython is None:
+        return False
+    try:
+        return ipython.get_ipython() is not None  # a running shell or kernel
+    except Exception:  # an IPython we cannot ask: be safe, keep nothing
+        return True
 
 
 def _traced_config() -> list[tuple[str, str]]:

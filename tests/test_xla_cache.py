@@ -92,6 +92,16 @@ def test_a_changed_user_module_or_a_notebook_is_not_served_a_kept_program(tmp_pa
     y = jnp.linspace(0, 1, 5)  # a shape not kept yet
     f = xla_cache.compile_program(user.f, (y,), key=None, name=tag)
     assert len(_files(tag)) == 2 and not f.kept and np.allclose(f(y), np.sin(np.asarray(y)))
-    monkeypatch.setenv("REFORMA_JAX_KEEP_TRACED", "0")
     monkeypatch.delattr(sys, "ps1")
-    assert not xla_cache.compile_program(user.f, (y,), key=None, name=tag).kept and len(_files(tag)) == 2
+    # IPython imported without a shell (a script that runs notebooks through nbclient) keeps its programs; a running
+    # shell or kernel (get_ipython() answers) keeps nothing
+    fake = type(sys)("IPython")
+    fake.get_ipython = lambda: None
+    monkeypatch.setitem(sys.modules, "IPython", fake)
+    assert xla_cache.compile_program(user.f, (y,), key=None, name=tag).kept and len(_files(tag)) == 3
+    fake.get_ipython = lambda: object()
+    z = jnp.linspace(0, 1, 6)
+    assert not xla_cache.compile_program(user.f, (z,), key=None, name=tag).kept and len(_files(tag)) == 3
+    monkeypatch.setenv("REFORMA_JAX_KEEP_TRACED", "0")
+    monkeypatch.delitem(sys.modules, "IPython")
+    assert not xla_cache.compile_program(user.f, (z,), key=None, name=tag).kept and len(_files(tag)) == 3

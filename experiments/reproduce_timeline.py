@@ -42,31 +42,34 @@ def _label(key: dict[str, Any]) -> str:
     return key["condition"] if key["condition"] != "learned" else f"learned α={float(key['alpha']):g}"
 
 
-def runs_of(out: Path, task: str | None = None, controller: str | None = None) -> list[Path]:
-    """DIR's run directories (of this task and controller, where given)."""
+def runs_of(out: Path, task: str | None = None, controller: str | None = None) -> list[tuple[Path, dict[str, Any]]]:
+    """DIR's run directories with their config.json (of this task and controller, where given)."""
     runs = []
     for d in sorted((out / "runs").iterdir()):
         if not (d / "config.json").is_file():
             continue
         cfg = json.loads((d / "config.json").read_text())
         if task in (None, cfg["task"]) and controller in (None, cfg["controller"]):
-            runs.append(d)
+            runs.append((d, cfg))
     return runs
 
 
 def runs_by_policy(out: Path, task: str | None = None, controller: str | None = None) -> dict[str, str]:
     """{policy fingerprint: run name} for DIR's runs (of this task and controller, where given)."""
     prints = {}
-    for d in runs_of(out, task, controller):
-        cfg = json.loads((d / "config.json").read_text())
+    for d, cfg in runs_of(out, task, controller):
         _, policies = evaluate.load_run(d)
         for i in range(cfg["seeds"]):
             prints[fingerprint(index(policies, i))] = d.name
     return prints
 
 
+def _unit_name(run: str) -> str:
+    return f"evaluate/{run.rsplit('-', 1)[0]}"  # a run dir is <controller>-<task>-<method>-<digest>
+
+
 def _unit_seconds(timings: dict[str, float], run: str) -> float | None:
-    name = f"evaluate/{run.rsplit('-', 1)[0]}"  # a run dir is <controller>-<task>-<method>-<digest>
+    name = _unit_name(run)
     return timings.get(name, timings.get(name + ":partial"))
 
 
@@ -80,24 +83,25 @@ def _split_by_units(runs: dict[str, dict[str, Any]], timings: dict[str, float]) 
         unit = _unit_seconds(timings, run)
         timed = {n: c["seconds"] for n, c in conds.items() if "seconds" in c}
         untimed = [n for n in conds if n not in timed]  # the DIR's first condition: nothing made before it
-        if unit is not None and len(untimed) == 1 and sum(timed.values()) <= unit + 2.0:
-            conds[untimed[0]].update(seconds=round(max(0.0, unit - sum(timed.values())), 1), first_of_a_command=True,
+        if unit is None:
+            continue
+        total = sum(timed.values())
+        if len(untimed) == 1 and total <= unit + 2.0:
+            conds[untimed[0]].update(seconds=round(max(0.0, unit - total), 1), first_of_a_command=True,
                                      derived_from_unit=True)
-            continue
-        if unit is None or not timed or sum(timed.values()) <= unit + 2.0:
-            continue
-        first = max(timed, key=timed.get)
-        rest = unit - (sum(timed.values()) - timed[first])
-        if rest >= 0:
-            conds[first].update(gap_s=timed[first], seconds=round(rest, 1), first_of_a_command=True,
-                                derived_from_unit=True)
+        elif total > unit + 2.0:
+            first = max(timed, key=timed.get)
+            rest = unit - (total - timed[first])
+            if rest >= 0:
+                conds[first].update(gap_s=timed[first], seconds=round(rest, 1), first_of_a_command=True,
+                                    derived_from_unit=True)
 
 
 def timeline(out: Path, task: str, controller: str, timings: dict[str, float] | None = None) -> dict[str, Any]:
     """This task and controller's runs → their conditions, timed over every evaluation unit of the store (a
     command that evaluated several tasks made the others' units in between)."""
     prints = runs_by_policy(out)
-    mine = {d.name for d in runs_of(out, task, controller)}
+    mine = {d.name for d, _ in runs_of(out, task, controller)}
     groups: dict[tuple[str, str], dict[str, Any]] = {}
     for u in Store(out / "store").units():
         key = u["key"]
@@ -162,14 +166,8 @@ def _commands_for(records: list[dict[str, Any]], task: str, controller: str) -> 
 
 def train_record(out: Path, task: str, controller: str) -> dict[str, dict[str, Any]]:
     """{run name: its summary.json} for DIR's finished training runs of this task and controller."""
-    runs = {}
-    for d in sorted((out / "runs").iterdir()):
-        if not (d / "summary.json").is_file() or not (d / "config.json").is_file():
-            continue
-        cfg = json.loads((d / "config.json").read_text())
-        if cfg["task"] == task and cfg["controller"] == controller:
-            runs[d.name] = json.loads((d / "summary.json").read_text())
-    return runs
+    return {d.name: json.loads((d / "summary.json").read_text()) for d, _ in runs_of(out, task, controller)
+            if (d / "summary.json").is_file()}
 
 
 def _unit(name: str, timings: dict[str, float]) -> str:
@@ -198,7 +196,7 @@ def markdown(runs: dict[str, dict[str, Any]], timings: dict[str, float]) -> str:
     lines = ["| run | unit s | fixed conditions s | learned conditions: s (policies that took more rounds) |",
              "|---|---|---|---|"]
     for run, conds in runs.items():
-        unit = _unit(f"evaluate/{run.rsplit('-', 1)[0]}", timings)
+        unit = _unit(_unit_name(run), timings)
         fixed = sum(c.get("seconds", 0.0) for n, c in conds.items() if not n.startswith("learned"))
         learned = [f"{n[len('learned '):]} {c.get('seconds', float('nan')):.0f}"
                    f"{'*' if c.get('first_of_a_command') else ''}"

@@ -31,8 +31,8 @@ def stack(trees: Sequence[Any]) -> Any:
 def index(tree: Any, i: int | Sequence[int] | np.ndarray) -> Any:
     """Entry i of a stacked pytree, or the entries `i` (a sequence of indices) stacked; negative i counts from the
     end. An index outside the leading axis is an IndexError (a traced index would be clamped silently)."""
-    if isinstance(i, jax.core.Tracer):  # inside a traced function: its own index op
-        return jax.tree.map(lambda x: x[i], tree)
+    if isinstance(i, jax.core.Tracer):  # inside a traced function: no host check, the same program inlined
+        return _indexed(tree, i)
     leaves = jax.tree.leaves(tree)
     if not leaves:
         return tree

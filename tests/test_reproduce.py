@@ -278,15 +278,21 @@ def test_an_evaluation_stops_between_its_conditions_at_the_deadline(paper_dir, t
     assert fresh.store.puts == 0
 
 
-def test_the_timeline_of_a_dir_times_every_condition(paper_dir, tmp_path, capsys):
-    """experiments/reproduce_timeline.py: every run's conditions, each with its device and seconds, the first
-    counted from the start of the command that made it (DIR/commands.jsonl); with --stage train, every run's
-    record beside its unit's seconds."""
+def _timeline_script():
+    """experiments/reproduce_timeline.py as a module (the experiments folder is no package)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
     try:
         import reproduce_timeline
     finally:
         sys.path.pop(0)
+    return reproduce_timeline
+
+
+def test_the_timeline_of_a_dir_times_every_condition(paper_dir, tmp_path, capsys):
+    """experiments/reproduce_timeline.py: every run's conditions, each with its device and seconds, the first
+    counted from the start of the command that made it (DIR/commands.jsonl); with --stage train, every run's
+    record beside its unit's seconds."""
+    reproduce_timeline = _timeline_script()
     out = tmp_path / "timeline.json"
     args = ["--task", "hover", "--controller", "parity", "--out", str(out)]
     assert reproduce_timeline.main([str(paper_dir), *args]) == 0
@@ -310,11 +316,7 @@ def test_the_timeline_times_a_command_s_first_condition_from_its_unit():
     """A DIR made before commands were recorded: a gap that spans two commands is timed as the unit's seconds less
     its other conditions, and so is the DIR's first condition; a run with a recorded command start is left as timed.
     The record keeps only the commands that name the task and controller (or all of them)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    try:
-        import reproduce_timeline as rt
-    finally:
-        sys.path.pop(0)
+    rt = _timeline_script()
     runs = {"parity-gate-ppo-0123456789": {"none": {}, "noiseX": {"seconds": 2.0}, "learned α=0.4": {"seconds": 10.0}},
             "parity-gate-rarl-0123456789": {"none": {"seconds": 1.0}, "learned α=0.4": {"seconds": 5.0},
                                             "learned α=0.2": {"seconds": 7000.0}},

@@ -1,6 +1,6 @@
 <!-- Crazyflie 2.x (CF2X) quadrotor for reforma_jax.
      Dynamics: one free body; rotor thrust/torque are NOT MuJoCo actuators -- reforma_jax computes the
-     per-motor wrench from RPMs (DESIGN §2) and writes it to xfrc_applied, so arm length, mass and inertia can
+     per-motor wrench from RPMs (SPEC §2) and writes it to xfrc_applied, so arm length, mass and inertia can
      be randomized per env. Contacts are disabled; the floor and the gate are geometry for rendering and for
      the task's geometric collision checks (reforma_jax/tasks reads the gate from the named geoms/site below). -->
 <mujoco model="cf2x">
@@ -24,7 +24,7 @@
   <worldbody>
     <light pos="0 0 4" dir="0 0 -1" directional="true"/>
     <geom name="floor" type="plane" size="3 3 0.05" material="grid"/>
-    <!-- Gate of the fly-through-gate task (DESIGN §5): plane y = -0.5, opening |x| <= 0.2, 0.15 <= z <= 0.45,
+    <!-- Gate of the fly-through-gate task (SPEC §5): plane y = -0.5, opening |x| <= 0.2, 0.15 <= z <= 0.45,
          frame 0.05 m thick (y) and 0.05 m wide. The opening is the site "gate_opening" (half sizes). -->
     <body name="gate" pos="0 -0.5 0">
       <site name="gate_opening" type="box" pos="0 0 0.3" size="0.2 0.025 0.15" rgba="0 0 0 0"/>

@@ -1,4 +1,4 @@
-"""How long must a fresh adversary train before the attacked return stops falling? (DESIGN §8)
+"""How long must a fresh adversary train before the attacked return stops falling? (SPEC §8)
 
 Trains fresh adversaries far past the evaluation budget against frozen trained policies (the first --policy-seeds
 seeds of each run given, every method and task), at α_train and 1.5 α_train, and records the attacked return of

@@ -1,4 +1,4 @@
-"""α calibration (DESIGN §6): learned-adversary attacks on a frozen, trained PPO hover policy over the
+"""α calibration (SPEC §6): learned-adversary attacks on a frozen, trained PPO hover policy over the
 α grid; α_train = the smallest α at which the strongest of several fresh adversaries (fixed budget) lowers the
 normalized return by at least a third (else 0.4).
 

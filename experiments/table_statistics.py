@@ -1,4 +1,4 @@
-"""The statistics of DESIGN §8 for a Tables II–III result JSON: the three questions read by fixed rules, the primary
+"""The statistics of SPEC §8 for a Tables II–III result JSON: the three questions read by fixed rules, the primary
 family (REFORMA vs each baseline on the learned category, Holm-corrected), the same family on the undisturbed return
 and on the drop, the paired REFORMA vs REFORMA-n test and the per-α drops, from the JSON's per-seed values.
 
@@ -32,7 +32,7 @@ def statistics_file(path: Path) -> Path:
             f"{datetime.date.today().isoformat()}, from the per-seed values of `{path.name}` (methods: "
             f"{', '.join(methods)}"
             + (f"; not in this table: {', '.join(absent)}, so its comparisons and question are left out" if absent
-               else "") + "). The primary family below is DESIGN §8's, applied after this table's uncorrected "
+               else "") + "). The primary family below is SPEC §8's, applied after this table's uncorrected "
             "pairwise tests (in its `.md`) had been read: declared before reading for the tables made since, not "
             "for this one.\n\n" + paper.statistics_md(paper.statistics(res)))
     out = path.with_name(f"{path.stem}_statistics.md")

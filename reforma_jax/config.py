@@ -13,7 +13,7 @@ from reforma_jax.fields import coerce
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rl.ppo import PPOConfig
 
-# α_train (DESIGN §6), from experiments/results/figures/alpha_calibration.json (H200, `experiments/calibrate_alpha.py
+# α_train (SPEC §6), from experiments/results/figures/alpha_calibration.json (H200, `experiments/calibrate_alpha.py
 # --adv-seeds 3 --adv-iters 60`): no α of the grid {0.01 … 0.4} let the strongest of 3 fresh learned adversaries
 # (3.9M env steps each) cut trained PPO's hover return by a third (0.4: −13 %), so the rule's fallback applies.
 ALPHA_TRAIN = 0.4
@@ -25,7 +25,7 @@ _PPO_DEFAULTS = {f.name: f.default for f in dataclasses.fields(PPOConfig)}
 class TrainConfig:
     task: str = "hover"
     method: str = "ppo"
-    controller: str = "parity"  # DESIGN §3: "parity" (the paper's environment) or "cascade"
+    controller: str = "parity"  # SPEC §3: "parity" (the paper's environment) or "cascade"
     seeds: int = 1  # independent runs, vmapped in one program
     seed: int = 0  # base PRNG seed
     total_steps: int = 10_000_000  # env steps per seed (rounded up to whole chunks)
@@ -101,7 +101,7 @@ class TrainConfig:
     def task_config(self, history: bool = False) -> tasks.TaskConfig:
         """The training env; `history`: with REFORMA's ring buffer for ρ (phase 2 and deployment)."""
         over = dict(self.task_overrides)
-        if self.spec.herd_size:  # α per episode from the method's range (DESIGN §6); e_α spans that range
+        if self.spec.herd_size:  # α per episode from the method's range (SPEC §6); e_α spans that range
             lo, hi = self.spec.alpha_range(self.alpha)
             over.setdefault("alpha_range", (lo, hi))
             over.setdefault("alpha_norm", max(hi, 1e-6))
@@ -161,7 +161,7 @@ def _tuplify(d: dict) -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
-# Presets: the shape of the learner matters more than the physics on a GPU (DESIGN §9).
+# Presets: the shape of the learner matters more than the physics on a GPU (SPEC §9).
 PRESETS: dict[str, dict[str, Any]] = {
     # One GPU: thousands of envs, large minibatches.
     "gpu": dict(num_envs=4096, unroll=32, total_steps=30_000_000, iters_per_chunk=10, eval_episodes=1024,

@@ -1,4 +1,4 @@
-"""The evaluation suite (paper §IV-B, Tables II–III; DESIGN §6 and §8): `python -m reforma_jax.evaluate RUN_DIR…`.
+"""The evaluation suite (paper §IV-B, Tables II–III; SPEC §6 and §8): `python -m reforma_jax.evaluate RUN_DIR…`.
 
 Every exported policy (one per training seed) is evaluated deterministically on the same randomized episodes —
 drones, starts and disturbance noise are a function of --seed only (common random numbers) — under:
@@ -43,9 +43,9 @@ from reforma_jax.store import Store, default_root
 from reforma_jax.tasks.oracle import episode_oracle
 from reforma_jax.treeutil import index, stack
 
-DEFAULT_BUDGET = attack.CONVERGED_BUDGET  # DESIGN §8: from the committed convergence study
+DEFAULT_BUDGET = attack.CONVERGED_BUDGET  # SPEC §8: from the committed convergence study
 FIXED = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ")
-LEARNED_MULTIPLES = (0.5, 1.0, 1.5)  # × α_train (DESIGN §6)
+LEARNED_MULTIPLES = (0.5, 1.0, 1.5)  # × α_train (SPEC §6)
 PAPER_ALPHAS = (0.005, 0.01, 0.015)  # the paper's literal values: extra rows
 CATEGORIES = {"noise": ("noiseX", "noiseY", "noiseZ"), "random": ("randomX", "randomY", "randomZ")}
 
@@ -110,7 +110,7 @@ def oracle_relative(summary: dict[str, Any], r_star: float) -> dict[str, Any]:
 
 def selection_keys(seed: int, budget: AttackBudget) -> jax.Array:
     """The episodes on which the strongest adversary is picked: a stream of their own, disjoint in draws from the
-    scoring episodes (DESIGN §8: the adversary is scored on episodes it was not selected on)."""
+    scoring episodes (SPEC §8: the adversary is scored on episodes it was not selected on)."""
     return jax.random.split(prng.stream(jax.random.PRNGKey(seed), "attack/selection"), budget.select_episodes)
 
 

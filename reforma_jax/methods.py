@@ -1,4 +1,4 @@
-"""Every method of the paper as data (DESIGN §7): one `Method` record each, over the same pieces.
+"""Every method of the paper as data (SPEC §7): one `Method` record each, over the same pieces.
 
 A record says how many adversaries the protagonist trains against (the herd, m) and how many of them attack at a
 time (worst k, paper eq. 3), how each episode's adversary strength α is drawn in training, what the protagonist
@@ -111,7 +111,7 @@ register(Method("ppo", "PPO with the same physical randomization, no adversary")
 register(Method("rarl", "RARL: one adversary at fixed α_train", herd_size=1, worst_k=1, alpha=(1.0, 1.0)))
 register(Method("rolah", "ROLAH: a herd of 10, the worst 3 attack, fixed α_train", herd_size=10, worst_k="30%",
                 alpha=(1.0, 1.0)))
-register(Method("rolah-dr", "ROLAH-DR (ablation, DESIGN §7): REFORMA's herd and α ~ U[0, 1.2 α_train], no μ, no ρ",
+register(Method("rolah-dr", "ROLAH-DR (ablation, SPEC §7): REFORMA's herd and α ~ U[0, 1.2 α_train], no μ, no ρ",
                 herd_size=10, worst_k="30%", alpha=(0.0, 1.2)))
 register(Method("reforma", "REFORMA: ROLAH's herd, α ~ U[0, 1.2 α_train], factor encoder μ, then ρ(s, ā, a^p)",
                 herd_size=10, worst_k="30%", alpha=(0.0, 1.2), encoder=_factor_encoder, latent_dim=8,

@@ -73,7 +73,7 @@ def significance_md(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-# --- the statistics of DESIGN §8: a declared primary family, the paired ablation, per-α drops -------------------------
+# --- the statistics of SPEC §8: a declared primary family, the paired ablation, per-α drops -------------------------
 PRIMARY_METHOD = "reforma"
 PRIMARY_OTHERS = ("ppo", "rarl", "rolah", "rolah-dr")  # REFORMA vs each, on the learned category
 PAIRED = ("reforma", "reforma-n")  # same seeds, same phase-1 program: they differ only in ρ's input
@@ -118,7 +118,7 @@ def _welch_family(runs: list[dict[str, Any]], value: Callable[[dict[str, Any]], 
 
 
 def primary_family(runs: list[dict[str, Any]], category: str = "learned") -> list[dict[str, Any]]:
-    """REFORMA vs each of PPO, RARL, ROLAH and ROLAH-DR on `category` (DESIGN §8, declared before reading): Welch's
+    """REFORMA vs each of PPO, RARL, ROLAH and ROLAH-DR on `category` (SPEC §8, declared before reading): Welch's
     t-test across seeds, Holm-corrected over the comparisons present."""
     return _welch_family(runs, lambda r: _per_seed(r, category), category)
 
@@ -185,7 +185,7 @@ def statistics(res: dict[str, Any]) -> dict[str, Any]:
     return {**st, "answers": answers(st)}
 
 
-# --- the three questions of the rerun, read off the tests above by fixed rules (DESIGN §8) --------------------------
+# --- the three questions of the rerun, read off the tests above by fixed rules (SPEC §8) --------------------------
 LEVEL = 0.05  # on Holm-corrected p within a family, on the paired p for the single declared ablation
 
 
@@ -263,7 +263,7 @@ def statistics_md(st: dict[str, Any]) -> str:
             f"{p(r['holm_p'])} |" for r in rows]
 
     lines = [answers_md(st["answers"])] if st.get("answers") else []
-    lines += ["**Primary family** (declared before reading, DESIGN §8): REFORMA vs each of PPO, RARL, ROLAH and "
+    lines += ["**Primary family** (declared before reading, SPEC §8): REFORMA vs each of PPO, RARL, ROLAH and "
               "ROLAH-DR on the learned category; Welch's t-test across seeds, Holm-corrected over the family.", "",
               *family(st["primary"])]
     for key, what in (("nominal", "the undisturbed return (none)"),

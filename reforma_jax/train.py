@@ -433,7 +433,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     spans `devices` local devices of each, and only process 0 writes the run directory's files (the checkpoints are
     written by all of them together, through Orbax: the run directory must be on a filesystem they share).
     `phase1_from`: the run directory of this run's phase-1 twin (`methods.phase1_twin`: REFORMA for REFORMA-n), same
-    config but for phase 2: phase 1 is not trained again but restored from its final checkpoint there (DESIGN §7:
+    config but for phase 2: phase 1 is not trained again but restored from its final checkpoint there (SPEC §7:
     the pair shares phase 1), and the summary's phase 1 is that run's, with `shared_from`."""
     rd = rundir.RunDir(run_dir)
     primary = shd.is_primary()

@@ -1,4 +1,4 @@
-"""The evaluation's attack budget is the one the committed convergence study gives by DESIGN §8's rule."""
+"""The evaluation's attack budget is the one the committed convergence study gives by SPEC §8's rule."""
 
 import json
 import sys
@@ -24,7 +24,7 @@ def test_the_default_budget_follows_the_committed_convergence_curves():
     for path in attack.CONVERGED_BUDGET_CURVES:
         res = json.loads((ROOT / path).read_text())
         s = res["settings"]
-        assert s["tolerance"] == 0.005  # DESIGN §8's rule
+        assert s["tolerance"] == 0.005  # SPEC §8's rule
         # the summary is the study's own reduction of its per-run curves (not an edited number)
         assert attack_convergence.summarize(res, s["tolerance"]) == res["summary"]
         per_iter = s["envs"] * s["unroll"]
@@ -42,4 +42,4 @@ def test_the_default_budget_follows_the_committed_convergence_curves():
     studied = set(needed)
     assert {attack.alpha_key(a) for a, _ in b.per_alpha} <= studied  # no per-α budget without its curve
     assert b.iterations == longest  # an α no study measured takes the longest attack measured
-    assert b.rounds >= 2 and b.spread_limit == 0.01  # DESIGN §8: more adversaries where the spread exceeds 0.01
+    assert b.rounds >= 2 and b.spread_limit == 0.01  # SPEC §8: more adversaries where the spread exceeds 0.01

@@ -25,7 +25,7 @@ def _tracked() -> list[Path]:
 def test_docs_are_found():
     files = {p.relative_to(ROOT).as_posix() for p in _tracked()}
     assert files, "git ls-files found none of the docs"
-    for must in ("README.md", "BENCHMARKS.md", "docs/DECISIONS.md", "experiments/results/README.md",
+    for must in ("README.md", "BENCHMARKS.md", "docs/DECISIONS.md", "docs/SPEC.md", "experiments/results/README.md",
                  "experiments/notebooks/results.ipynb", "tests/test_docs.py"):
         assert must in files
 
@@ -62,3 +62,20 @@ def test_links_between_docs_resolve():
                 if anchor not in heads:
                     bad.append(f"{path.relative_to(ROOT)}: {target} (no such heading)")
     assert not bad, "broken links:\n" + "\n".join(bad)
+
+
+def test_spec_sections_cited_exist():
+    """Every `SPEC §n` the code and docs cite is a numbered section of docs/SPEC.md, the file they point to."""
+    spec = (ROOT / "docs" / "SPEC.md").read_text(encoding="utf-8")
+    sections = set(re.findall(r"^## ([0-9]+)\. ", spec, re.M))
+    assert sections == {str(n) for n in range(1, 12)}
+    cited, bad = 0, []
+    for path in _tracked():
+        for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+            for group in re.findall(r"SPEC(?:'s)? (§[0-9]+(?:(?:,| and) §[0-9]+)*)", line):
+                for number in re.findall(r"§([0-9]+)", group):
+                    cited += 1
+                    if number not in sections:
+                        bad.append(f"{path.relative_to(ROOT)}:{n}: §{number}")
+    assert cited > 50, f"only {cited} citations of SPEC found: the pattern no longer matches how they are written"
+    assert not bad, "SPEC sections that do not exist:\n" + "\n".join(bad)

@@ -26,7 +26,7 @@ def test_profile_split_recovers_rollout_and_update():
 
 
 def test_convergence_summary_takes_the_strongest_adversary_and_the_rule():
-    """Per α: the strongest adversary of each policy seed, averaged over seeds and runs, then DESIGN §8's rule; the
+    """Per α: the strongest adversary of each policy seed, averaged over seeds and runs, then SPEC §8's rule; the
     spread is each run's mean std across its adversaries at the last point."""
     steps = [1, 2, 3, 4, 5, 6, 7, 8]
     flat_from_4 = [0.9, 0.6, 0.4, 0.3, 0.3, 0.3, 0.3, 0.3]

@@ -177,8 +177,8 @@ def test_only_the_worst_k_update_and_the_worst_k_are_reselected():
 
 
 def test_the_budget_rule_of_a_convergence_curve():
-    """DESIGN §8: the smallest B whose last quarter (0.75 B → B) lowers the attacked return by less than 0.005, at
-    B and every later point. On the probe's curve (PPO hover, α = 0.6; DESIGN §8) the last quarter still lowers
+    """SPEC §8: the smallest B whose last quarter (0.75 B → B) lowers the attacked return by less than 0.005, at
+    B and every later point. On the probe's curve (PPO hover, α = 0.6; SPEC §8) the last quarter still lowers
     the return by 0.011 at 10.5M and 0.009 at 13.1M: not converged by the rule; a looser tolerance picks those."""
     steps = [2.6e6, 3.9e6, 5.2e6, 7.9e6, 10.5e6, 13.1e6]
     probe = [0.564, 0.351, 0.278, 0.233, 0.222, 0.216]
@@ -190,7 +190,7 @@ def test_the_budget_rule_of_a_convergence_curve():
 
 
 def test_more_adversaries_where_their_spread_exceeds_the_limit():
-    """DESIGN §8: a policy whose adversaries' selection returns spread more than `spread_limit` gets `seeds` more,
+    """SPEC §8: a policy whose adversaries' selection returns spread more than `spread_limit` gets `seeds` more,
     up to `rounds` rounds; round 0 is the single-round attack itself, a later round trains against the policies that
     call for it only (the same program when all do), a policy's extra adversaries are the same whichever others get
     theirs, and the strongest is picked among the adversaries that count."""

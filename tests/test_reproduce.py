@@ -72,7 +72,7 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
 
 
 def test_reforma_n_starts_phase_2_from_reforma_s_phase_1(paper_dir):
-    """DESIGN §7: the pair shares phase 1 (the same program on the same seeds: tests/test_rma.py), so the plan
+    """SPEC §7: the pair shares phase 1 (the same program on the same seeds: tests/test_rma.py), so the plan
     trains it once; REFORMA-n's run records where its phase 1 comes from, and only its phase 2 is its own."""
     for task in ("hover",):
         rf, rn = (next((paper_dir / "runs").glob(f"parity-{task}-{m}-??????????")) for m in ("reforma", "reforma-n"))

@@ -245,7 +245,7 @@ def test_phase2_acts_with_z_hat_from_rho():
 
 
 def test_reforma_n_trains_reforma_s_phase_1_program_on_the_same_seeds():
-    """What lets REFORMA-n start phase 2 from REFORMA's phase-1 checkpoint (DESIGN §7, `train.run(phase1_from=)`):
+    """What lets REFORMA-n start phase 2 from REFORMA's phase-1 checkpoint (SPEC §7, `train.run(phase1_from=)`):
     the two configs build the same phase-1 program and the same seed keys."""
     a, b = _rf(), _rf(method="reforma-n")
     ta, tb = train.make_train(a), train.make_train(b)

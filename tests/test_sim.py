@@ -140,7 +140,7 @@ def _step_response(mode, n=200, hz=48):
 
 
 def test_cascade_settles_parity_keeps_oscillating():
-    """DESIGN §3: the cascade settles for ≥ 90 % of Table I drones; parity keeps the reference's oscillation."""
+    """SPEC §3: the cascade settles for ≥ 90 % of Table I drones; parity keeps the reference's oscillation."""
     prm, res_c, tilt_c = _step_response("cascade")
     settled = res_c < 0.1
     print(f"\ncascade: {settled.mean():.1%} of 200 Table I drones settle (max |ω| < 0.1 rad/s in the last 1 s); "

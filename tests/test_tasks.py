@@ -89,7 +89,7 @@ def test_batched_equals_unbatched_and_mixing():
 
 
 def test_zero_action_return_and_reward_range():
-    """Hover with a = 0 for a whole episode: rewards in [0, 1], normalized return ≈ 0.7 (DESIGN §5)."""
+    """Hover with a = 0 for a whole episode: rewards in [0, 1], normalized return ≈ 0.7 (SPEC §5)."""
     s0 = _reset(seed=2)
     T = ENV.cfg.max_steps
     zeros = jnp.zeros((T, B, 4))

@@ -83,10 +83,10 @@ def alpha_key(alpha: float) -> float:
 @dataclasses.dataclass(frozen=True)
 class AttackBudget:
     """The learned adversary's budget: `seeds` fresh adversaries per policy and α, each trained for `iterations` PPO
-    iterations of `envs` × `unroll` env steps; the strongest on `select_episodes` episodes of its own (DESIGN §8:
+    iterations of `envs` × `unroll` env steps; the strongest on `select_episodes` episodes of its own (SPEC §8:
     never the scoring episodes) counts.
 
-    `rounds`: DESIGN §8's "more where the spread exceeds 0.01": after a round, each policy whose adversaries' returns
+    `rounds`: SPEC §8's "more where the spread exceeds 0.01": after a round, each policy whose adversaries' returns
     on the selection episodes spread (std) more than `spread_limit` gets `seeds` more fresh adversaries, up to
     `rounds` rounds (trained against those policies only). `per_alpha`: ((α, iterations), ...) where the
     convergence study set a budget of its own for an α (`at`)."""
@@ -136,7 +136,7 @@ class AttackBudget:
         return {**d, "env_steps_per_adversary": self.env_steps}
 
 
-# The evaluation budget, from the committed convergence studies (DESIGN §8's rule, `budget_from_curve`; 3 fresh
+# The evaluation budget, from the committed convergence studies (SPEC §8's rule, `budget_from_curve`; 3 fresh
 # adversaries against 2 policy seeds of each method studied, parity controller, 2048 envs × 32 steps per iteration,
 # to 26.2M env steps; where several studies measured one α, the longest need; tests/test_attack_budget.py checks
 # these numbers against the files):
@@ -301,7 +301,7 @@ def merge_rounds(res: AttackResult, new: AttackResult, more: np.ndarray) -> Atta
 
 
 def budget_from_curve(steps: list[int], ret: np.ndarray, tolerance: float = 0.005) -> int | None:
-    """DESIGN §8's rule: the smallest B of `steps` such that ret(0.75 B) − ret(B) < tolerance at B and at every later
+    """SPEC §8's rule: the smallest B of `steps` such that ret(0.75 B) − ret(B) < tolerance at B and at every later
     point (ret is interpolated linearly at 0.75 B; before the first point it is not defined). None if no point
     qualifies: the curve has not converged within the steps trained."""
     steps_a, ret = np.asarray(steps, np.float64), np.asarray(ret, np.float64)

@@ -1,6 +1,6 @@
-"""The VEL action map and gym-pybullet-drones' `DSLPIDControl`, ported to pure JAX (DESIGN §3).
+"""The VEL action map and gym-pybullet-drones' `DSLPIDControl`, ported to pure JAX (SPEC §3).
 
-Two modes (DESIGN §3):
+Two modes (SPEC §3):
 - ``parity``: the whole cascade runs once per policy step with the reference's fixed gains and per-motor
   PWM clipping, exactly like gym-pybullet-drones (the paper's environment).
 - ``cascade``: the velocity loop runs at the policy rate, the attitude loop at the physics rate, with the
@@ -98,7 +98,7 @@ def position_stage(
     """Velocity/position loop → (thrust PWM, desired rotation R_d, new state).
 
     Target position = current position (VEL mode), so e_p = 0; the gravity feed-forward uses the episode's
-    true mass (DESIGN §3: a flight controller is calibrated to its airframe).
+    true mass (SPEC §3: a flight controller is calibrated to its airframe).
     """
     e_p = jnp.zeros(3)
     e_v = v_target - vel

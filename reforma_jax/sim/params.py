@@ -1,4 +1,4 @@
-"""CF2X constants, the per-env drone parameter pytree, and domain randomization (paper Table I, DESIGN §2, §4).
+"""CF2X constants, the per-env drone parameter pytree, and domain randomization (paper Table I, SPEC §2, §4).
 
 Everything a single env may fly differently lives in `DroneParams` (one scalar per field per env, batched by
 vmap). Everything shared by every drone (motor constants, controller gains) is a module constant: changing a
@@ -14,7 +14,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-# --- CF2X facts (gym-pybullet-drones assets/cf2x.urdf, DESIGN §2) -----------------------------------------
+# --- CF2X facts (gym-pybullet-drones assets/cf2x.urdf, SPEC §2) -----------------------------------------
 MASS0 = 0.027  # kg
 ARM0 = 0.0397  # m; lever arm about x and y is ARM / sqrt(2)
 IXX0 = 1.4e-5  # kg m^2 (= Iyy)

@@ -1,4 +1,4 @@
-"""The MJX quadrotor: MJCF loading, the rotor wrench (DESIGN §2), drag (§4) and the policy-step substep loop.
+"""The MJX quadrotor: MJCF loading, the rotor wrench (SPEC §2), drag (§4) and the policy-step substep loop.
 
 One policy step = `substeps` MJX physics steps (240 Hz) with the controller in the loop:
 ``parity`` computes the RPMs once and holds them (zero-order hold, gym-pybullet-drones); ``cascade`` runs the
@@ -49,7 +49,7 @@ class SimConfig:
 
     physics_hz: int = 240
     ctrl_hz: int = 48  # policy rate; 30 Hz (gym-pybullet-drones main) works too
-    controller: str = "parity"  # "parity" | "cascade" (DESIGN §3)
+    controller: str = "parity"  # "parity" | "cascade" (SPEC §3)
 
     def __post_init__(self):
         if self.controller not in C.CONTROLLER_MODES:

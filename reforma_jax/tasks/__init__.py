@@ -1,4 +1,4 @@
-"""Tasks: `make(name, **overrides) → Env`. Names: hover, gate, hover-takeoff (DESIGN §5)."""
+"""Tasks: `make(name, **overrides) → Env`. Names: hover, gate, hover-takeoff (SPEC §5)."""
 
 from __future__ import annotations
 

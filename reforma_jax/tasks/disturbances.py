@@ -1,6 +1,6 @@
 """What happens to the protagonist's action before it is flown: evaluation disturbances and NR-MDP mixing.
 
-Order (DESIGN §6): a^p → evaluation disturbance (noise / random on one axis) → NR-MDP mixing (paper eq. 2)
+Order (SPEC §6): a^p → evaluation disturbance (noise / random on one axis) → NR-MDP mixing (paper eq. 2)
 ā = (1 − α) a^p + α a^a → VEL map → controller. The executed ā is what the policy observes next step.
 """
 
@@ -13,7 +13,7 @@ import jax.numpy as jnp
 NONE, NOISE, RANDOM = 0, 1, 2
 KINDS = {"none": NONE, "noise": NOISE, "random": RANDOM}
 AXES = {"x": 0, "y": 1, "z": 2}
-NOISE_STD = 0.5  # DESIGN §6: a^p[i] + N(0, 0.5²); fixed, not tuned to the paper's numbers
+NOISE_STD = 0.5  # SPEC §6: a^p[i] + N(0, 0.5²); fixed, not tuned to the paper's numbers
 
 
 @flax.struct.dataclass

@@ -1,4 +1,4 @@
-"""The fly-through-gate task's geometry and failure test (DESIGN §5), read from the MJCF.
+"""The fly-through-gate task's geometry and failure test (SPEC §5), read from the MJCF.
 
 The gate is the body "gate" of `assets/quadrotor.xml`: the site "gate_opening" is the opening (its y half
 size is half the frame thickness), every box geom of the body is frame. The drone counts as a sphere of radius

@@ -1,4 +1,4 @@
-"""Rewards of the hover tasks (DESIGN §5). Every reward is in [0, 1] per step."""
+"""Rewards of the hover tasks (SPEC §5). Every reward is in [0, 1] per step."""
 
 from __future__ import annotations
 

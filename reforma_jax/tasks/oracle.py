@@ -1,8 +1,8 @@
-"""The oracle return R* of an episode (DESIGN §8): what an ideal flight of that episode's drone earns.
+"""The oracle return R* of an episode (SPEC §8): what an ideal flight of that episode's drone earns.
 
 The ideal drone flies straight from its start to the target (gate: through the centre of the opening) at its VEL
 speed limit v from t = 0, then holds the target exactly. After policy step t it is d(t) = max(0, d_0 − v·t/f)
-from the target along its path of length d_0, and earns r_t = max(0, 1 − d(t)) (the distance reward, DESIGN §5),
+from the target along its path of length d_0, and earns r_t = max(0, 1 − d(t)) (the distance reward, SPEC §5),
 so R* = (1/T) Σ_{t=1..T} r_t over the T steps of the episode at f Hz. The sum is closed form (piecewise linear in
 t), exact in float64 on the host.
 

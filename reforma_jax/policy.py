@@ -1,10 +1,7 @@
-"""Deployable policies: `Policy` (what evaluation, export and rendering act with) and its export format.
-
-A memoryless policy (PPO, RARL, ROLAH) is the actor plus its obs normalizer: a = π(s_t, ā_{t−1}). A REFORMA
-policy adds the adaptation module ρ: a = π(s_t, ā_{t−1}, ρ(history)) (paper Fig. 1, deployment). `act` takes
-only the observation and the history window — never e_t, the critic or the factor encoder μ — so a deployed
-policy cannot use privileged information. An export is one small, self-describing file per seed (flax msgpack:
-the arrays and a JSON meta with the config they need).
+"""Exported policies: one small, self-describing file per seed (flax msgpack: the deployable arrays of a
+`Policy` — actor, obs normalizer, ρ; never the critic or the factor encoder μ — and a JSON meta with the config they
+need), its loader, and the fingerprint results are stored under. `Policy` and how it acts live in
+`reforma_jax.rl.deploy`; they are importable from here too, as the one import a user of exported policies needs.
 """
 
 from __future__ import annotations
@@ -18,70 +15,16 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import serialization, struct
+from flax import serialization
 
 from reforma_jax import checkpoint
-from reforma_jax.rl import networks, rma, rollout
-from reforma_jax.rl.networks import ACParams, NetworkConfig, Params
-from reforma_jax.tasks import history
+from reforma_jax.rl import networks, rma
+from reforma_jax.rl.deploy import Policy, act, act_fn, carried_act
+from reforma_jax.rl.networks import NetworkConfig
+
+__all__ = ["FORMAT", "Policy", "act", "act_fn", "carried_act", "export_policy", "fingerprint", "load_policy"]
 
 FORMAT = "reforma_jax.policy/1"  # the export format's name and version
-
-
-@struct.dataclass
-class Policy:
-    """A deterministic deployable policy; a pytree (vmap it over seeds)."""
-
-    params: ACParams  # actor + obs normalizer (critic and encoder, if present, are never used)
-    rho: Params | None = None  # REFORMA's adaptation module; None for a memoryless policy
-    variant: str = struct.field(pytree_node=False, default="")  # "", "reforma" or "reforma-n"
-    history_len: int = struct.field(pytree_node=False, default=0)  # steps of history ρ reads (0: none)
-
-
-def _check_history(policy: Policy, steps: int | None) -> None:
-    """A clear error unless the history given (`steps`, None: none) is the one this policy's ρ reads."""
-    if steps != policy.history_len:
-        got = "none" if steps is None else f"{steps} steps"
-        raise ValueError(f"this {policy.variant} policy reads a history of {policy.history_len} steps, got {got}: "
-                         f"evaluate it in an env with task history_len = {policy.history_len}")
-
-
-def act(policy: Policy, obs: jax.Array, window: jax.Array | None = None) -> jax.Array:
-    """Deterministic action [..., 4] from obs (s_t, ā_{t−1}) [..., 20] and, for REFORMA, the history window
-    [..., H, 24] (`tasks.history.window`)."""
-    obs = jnp.asarray(obs, jnp.float32)
-    if policy.rho is None:
-        return networks.deterministic_action(policy.params, obs)
-    _check_history(policy, None if window is None else window.shape[-2])
-    z_hat = rma.adapted_latent(policy.params, policy.rho, window, policy.variant)
-    return networks.deterministic_action(policy.params, obs, z_hat)
-
-
-def act_fn(policy: Policy) -> rollout.Act:
-    """Batched env state → action, reading only obs and the history window: what `rollout.episode_returns`,
-    the training-time scoring and the attack take."""
-    return lambda s: act(policy, s.obs, rollout.obs_window(s))
-
-
-def carried_act(policy: Policy) -> rollout.Act | rollout.CarryAct:
-    """The policy for a long rollout with it frozen (the learned attack's training): a memoryless policy is `act_fn`;
-    one with ρ carries ρ's blocks from step to step (`rma.rho_step`: the same ẑ as `act` on the window, to float
-    rounding, for about 40× fewer multiply-adds at H = 300). Scoring and deployment use `act_fn`."""
-    if policy.rho is None:
-        return act_fn(policy)
-
-    def init(s: Any) -> rma.RhoCache:
-        _check_history(policy, s.history.shape[-2])
-        return jax.vmap(lambda h, t: rma.rho_cache(policy.params, policy.rho, history.window(h, t), t,
-                                                   policy.variant))(s.history, s.t)
-
-    def step(cache: rma.RhoCache, s: Any) -> tuple[jax.Array, rma.RhoCache]:
-        _check_history(policy, s.history.shape[-2])
-        z_hat, cache = jax.vmap(lambda c, h, t: rma.rho_step(policy.params, policy.rho, c, h, t, policy.variant))(
-            cache, s.history, s.t)
-        return networks.deterministic_action(policy.params, s.obs, z_hat), cache
-
-    return rollout.CarryAct(init, step)
 
 
 def _arrays(policy: Policy) -> dict[str, Any]:

@@ -63,3 +63,34 @@ def test_source_checkout_not_installed_reads_the_checkouts_mjcf(monkeypatch):
         assert "missing.xml" in str(e) and "pip install" in str(e)
     else:
         raise AssertionError("a missing asset must raise")
+
+
+LAYERS = ("sim", "tasks", "rl")  # then everything else: train, evaluate, reproduce, the CLIs
+UTILITIES = {"prng", "treeutil", "xla_cache", "fields"}  # helpers any layer may use
+
+
+def _package_imports(path: Path) -> set[str]:
+    """The reforma_jax modules `path` imports (any scope), as dotted names under reforma_jax."""
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "reforma_jax":
+            out |= {f"{node.module}.{a.name}" if node.module == "reforma_jax" else node.module for a in node.names}
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.split(".")[0] == "reforma_jax"}
+    return {m.split(".", 1)[1] for m in out if "." in m}
+
+
+def test_layers_import_only_downwards():
+    """sim → tasks → rl → the rest: a module of a layer imports its own layer, the layers below it and the
+    utilities, never a module above it (the learned attack acts with a deployed policy through `rl.deploy`)."""
+    bad = []
+    for layer_index, layer in enumerate(LAYERS):
+        allowed = set(LAYERS[:layer_index + 1])
+        for path in sorted((ROOT / "reforma_jax" / layer).rglob("*.py")):
+            for mod in _package_imports(path):
+                top = mod.split(".")[0]
+                if top not in allowed and top not in UTILITIES:
+                    bad.append(f"{path.relative_to(ROOT)} imports reforma_jax.{mod}")
+    assert not bad, "imports against the layering:\n" + "\n".join(bad)

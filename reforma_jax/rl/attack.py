@@ -15,9 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import policy as pol
 from reforma_jax import prng, tasks, xla_cache
-from reforma_jax.rl import herd, networks, ppo, rollout
+from reforma_jax.rl import deploy, herd, networks, ppo, rollout
 from reforma_jax.rl.networks import ACParams
 from reforma_jax.sim.params import PRIV_DIM
 from reforma_jax.treeutil import index, stack
@@ -36,17 +35,17 @@ def fresh_adversaries(key: jax.Array, n: int, cfg: ppo.PPOConfig) -> ppo.TrainSt
 
 
 def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, iterations: int,
-                act: Callable[[pol.Policy], Any] = pol.carried_act) -> Any:
+                act: Callable[[deploy.Policy], Any] = deploy.carried_act) -> Any:
     """→ attack(policy, adversary, key, alpha) → (trained adversary, mean training return per iteration).
 
-    `policy` is the frozen `policy.Policy` under attack, acting through `act(policy)` in the rollouts (default
-    `policy.carried_act`: as deployed, with ρ carried from step to step; `policy.act_fn` runs ρ over the window);
+    `policy` is the frozen `deploy.Policy` under attack, acting through `act(policy)` in the rollouts (default
+    `deploy.carried_act`: as deployed, with ρ carried from step to step; `deploy.act_fn` runs ρ over the window);
     `adversary` a fresh `ppo.TrainState` made outside the jitted program (`fresh_adversaries`, vmap for several
     seeds). The adversary sees s_t and gets −r. α is a traced argument: one compiled program serves every α of a
     sweep.
     """
 
-    def attack(policy: pol.Policy, adversary: ppo.TrainState, key: jax.Array, alpha: jax.Array):
+    def attack(policy: deploy.Policy, adversary: ppo.TrainState, key: jax.Array, alpha: jax.Array):
         k_env, key = jax.random.split(key)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, num_envs))
 
@@ -67,11 +66,11 @@ def make_attack(env: tasks.Env, cfg: ppo.PPOConfig, num_envs: int, unroll: int, 
     return attack
 
 
-def attacked_returns(env: tasks.Env, policy: pol.Policy, adversary: ACParams, keys: jax.Array,
+def attacked_returns(env: tasks.Env, policy: deploy.Policy, adversary: ACParams, keys: jax.Array,
                      alpha: jax.Array) -> jax.Array:
     """Deterministic normalized returns [N] of the policy under the (deterministic) adversary at α."""
     adv = lambda s: networks.deterministic_action(adversary, s)  # noqa: E731
-    return rollout.episode_returns(env, pol.act_fn(policy), keys, adversary=adv, alpha=alpha)
+    return rollout.episode_returns(env, deploy.act_fn(policy), keys, adversary=adv, alpha=alpha)
 
 
 def alpha_key(alpha: float) -> float:
@@ -230,7 +229,7 @@ def _round_setup(env: tasks.Env, alpha: float, budget: AttackBudget, score_keys:
     return budget, program, score_keys if select_keys is None else select_keys
 
 
-def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, keys: jax.Array,
+def learned_attack(env: tasks.Env, policies: deploy.Policy, alpha: float, budget: AttackBudget, keys: jax.Array,
                    score_keys: jax.Array, select_keys: jax.Array | None = None) -> AttackResult:
     """Train `budget.seeds` fresh adversaries against each of the stacked frozen `policies` [S] at α and score them
     (`make_learned_attack`); then, up to `budget.rounds` rounds in all, `seeds` more for each policy whose
@@ -259,7 +258,7 @@ def learned_attack(env: tasks.Env, policies: pol.Policy, alpha: float, budget: A
     return res
 
 
-def compile_ahead(env: tasks.Env, policies: pol.Policy, alpha: float, budget: AttackBudget, score_keys: jax.Array,
+def compile_ahead(env: tasks.Env, policies: deploy.Policy, alpha: float, budget: AttackBudget, score_keys: jax.Array,
                   select_keys: jax.Array | None = None, n_policies: int | None = None) -> None:
     """Compile the first round of `learned_attack` with these arguments for their shapes, without running it: the
     round program (`xla_cache.KeptJit`) keeps it for the call that runs it, and the persistent compilation cache for

@@ -41,14 +41,14 @@ def _adv_value(adv: ACParams, obs: jax.Array, priv: jax.Array) -> jax.Array:
 
 
 # A deterministic protagonist: batched env state [N] → action [N, 4]. It picks what it may see: a deployed
-# `policy.Policy` reads only obs and the history window; `training_act` may also read e_t through its encoder.
+# `deploy.Policy` reads only obs and the history window; `training_act` may also read e_t through its encoder.
 Act = Callable[[EnvState], jax.Array]
 
 
 @dataclasses.dataclass(frozen=True)
 class CarryAct:
     """A frozen deterministic protagonist that carries per-env state of its own from step to step (a cache of its
-    layers, `policy.carried_act`): init(states [B]) → carry, built from what the states hold (a rollout may start
+    layers, `deploy.carried_act`): init(states [B]) → carry, built from what the states hold (a rollout may start
     mid-episode); step(carry, states [B]) → (actions [B, 4], carry). `collect` threads the carry through its scan."""
 
     init: Callable[[EnvState], Any]

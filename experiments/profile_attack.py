@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     help="untrained REFORMA policies whose ρ reads H history steps (default: memoryless ones)")
     ap.add_argument("--rho-window", action="store_true",
                     help="run ρ over the whole window at every rollout step instead of carrying its blocks "
-                         "(`policy.carried_act`): the two side by side")
+                         "(`rl.deploy.carried_act`): the two side by side")
     ap.add_argument("--policies", type=int, default=10, help="policy seeds S")
     ap.add_argument("--adversaries", type=int, default=3, help="fresh adversaries n per policy")
     ap.add_argument("--envs", type=int, default=2048)

@@ -72,7 +72,7 @@ def seed_parts(cfg: TrainConfig, carry: Any, i: int) -> tuple[pol.Policy, ACPara
 
 def trace(env: tasks.Env, policy: pol.Policy, adversary: ACParams, keys: jax.Array, alpha: jax.Array,
           prot: ACParams | None = None) -> dict[str, jax.Array]:
-    """Deterministic episodes [N] of the deployed `policy` (`policy.act` on obs and the history window) attacked by
+    """Deterministic episodes [N] of the deployed `policy` (`rl.deploy.act` on obs and the history window) attacked by
     the deterministic `adversary` with α following `alpha` [N, T] per episode step (`Env.step`); T steps.
 
     → z_hat [T, N, L], alpha [T, N] (what acted), alive [T, N] (before the first termination), reward [T, N],

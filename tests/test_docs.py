@@ -68,8 +68,9 @@ def test_spec_sections_cited_exist():
     """Every `SPEC §n` the code and docs cite is a numbered section of docs/SPEC.md, the file they point to."""
     spec = (ROOT / "docs" / "SPEC.md").read_text(encoding="utf-8")
     sections = set(re.findall(r"^## ([0-9]+)\. ", spec, re.M))
-    assert sections == {str(n) for n in range(1, 12)}
-    cited, bad = 0, []
+    assert sections == {str(n) for n in range(1, len(sections) + 1)}, f"SPEC's sections are not 1…n: {sections}"
+    bad = [f"docs/SPEC.md: §{n}" for n in re.findall(r"§([0-9]+)", spec) if n not in sections]  # its own references
+    cited = 0
     for path in _tracked():
         for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
             for group in re.findall(r"SPEC(?:'s)? (§[0-9]+(?:(?:,| and) §[0-9]+)*)", line):

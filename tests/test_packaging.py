@@ -1,6 +1,7 @@
 """The package as a user gets it: the wheel carries the MJCF and flies outside the repository; a first import is
-quiet."""
+quiet; its layers import only downwards."""
 
+import ast
 import os
 import subprocess
 import sys
@@ -65,32 +66,47 @@ def test_source_checkout_not_installed_reads_the_checkouts_mjcf(monkeypatch):
         raise AssertionError("a missing asset must raise")
 
 
+
 LAYERS = ("sim", "tasks", "rl")  # then everything else: train, evaluate, reproduce, the CLIs
-UTILITIES = {"prng", "treeutil", "xla_cache", "fields"}  # helpers any layer may use
+UTILITIES = {"prng", "treeutil", "xla_cache", "fields", "runlog"}  # helpers any layer may use
 
 
-def _package_imports(path: Path) -> set[str]:
-    """The reforma_jax modules `path` imports (any scope), as dotted names under reforma_jax."""
-    import ast
-
+def _package_imports(source: str, package: tuple[str, ...]) -> set[str]:
+    """The reforma_jax modules a module of `package` (("reforma_jax", "rl") for reforma_jax/rl/x.py) imports in
+    `source`, in any scope, relative imports resolved; dotted names below reforma_jax."""
     out = set()
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "reforma_jax":
-            out |= {f"{node.module}.{a.name}" if node.module == "reforma_jax" else node.module for a in node.names}
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom):
+            base = ".".join(package[:len(package) - node.level + 1]) if node.level else ""
+            module = ".".join(x for x in (base, node.module) if x)
+            if module.split(".")[0] == "reforma_jax":  # `from reforma_jax import policy`, `from . import deploy`
+                names_are_modules = node.module is None or module == "reforma_jax"
+                out |= {f"{module}.{a.name}" for a in node.names} if names_are_modules else {module}
         elif isinstance(node, ast.Import):
             out |= {a.name for a in node.names if a.name.split(".")[0] == "reforma_jax"}
     return {m.split(".", 1)[1] for m in out if "." in m}
 
 
+def _layering_errors(paths: list[Path], allowed: set[str]) -> list[str]:
+    return [f"{p.relative_to(ROOT)} imports reforma_jax.{m}" for p in paths
+            for m in sorted(_package_imports(p.read_text(encoding="utf-8"), p.relative_to(ROOT).parts[:-1]))
+            if m.split(".")[0] not in allowed]
+
+
 def test_layers_import_only_downwards():
     """sim → tasks → rl → the rest: a module of a layer imports its own layer, the layers below it and the
-    utilities, never a module above it (the learned attack acts with a deployed policy through `rl.deploy`)."""
-    bad = []
-    for layer_index, layer in enumerate(LAYERS):
-        allowed = set(LAYERS[:layer_index + 1])
-        for path in sorted((ROOT / "reforma_jax" / layer).rglob("*.py")):
-            for mod in _package_imports(path):
-                top = mod.split(".")[0]
-                if top not in allowed and top not in UTILITIES:
-                    bad.append(f"{path.relative_to(ROOT)} imports reforma_jax.{mod}")
+    utilities, never a module above it (the learned attack acts with a deployed policy through `rl.deploy`); the
+    utilities import only each other and sim (the MJCF's path)."""
+    pkg = ROOT / "reforma_jax"
+    bad = _layering_errors([pkg / f"{u}.py" for u in sorted(UTILITIES)], UTILITIES | {"sim"})
+    for i, layer in enumerate(LAYERS):
+        bad += _layering_errors(sorted((pkg / layer).rglob("*.py")), set(LAYERS[:i + 1]) | UTILITIES)
     assert not bad, "imports against the layering:\n" + "\n".join(bad)
+
+
+def test_the_layering_check_reads_every_import_form():
+    """The check above sees absolute, `from reforma_jax import`, relative, aliased and function-level imports."""
+    text = ("from reforma_jax import policy\nfrom reforma_jax.train import run\nfrom ..evaluate import x\n"
+            "from . import deploy\nimport reforma_jax.render as r\n\ndef f():\n    from reforma_jax.paper import y\n")
+    got = _package_imports(text, ("reforma_jax", "rl"))
+    assert got == {"policy", "train", "evaluate", "rl.deploy", "render", "paper"}, got

@@ -300,7 +300,7 @@ def test_carried_rho_equals_rho_on_the_window(H, variant):
 
 
 def test_an_attack_rollout_carries_rho_and_flies_as_the_window_policy():
-    """`policy.carried_act` in `rollout.collect` (the learned attack's rollout): started mid-episode (t > H) from the
+    """`deploy.carried_act` in `rollout.collect` (the learned attack's rollout): started mid-episode (t > H) from the
     states alone, it flies 12 steps as `act_fn` does (ρ on the whole window every step), to float rounding."""
     prot = _prot()
     rho = rma.init_adapt(jax.random.PRNGKey(8), 40, 8, "reforma", 1e-3).rho

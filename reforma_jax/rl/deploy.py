@@ -3,8 +3,8 @@
 A memoryless policy (PPO, RARL, ROLAH, ROLAH-DR) is the actor plus its obs normalizer: a = π(s_t, ā_{t−1}). A
 REFORMA policy adds the adaptation module ρ: a = π(s_t, ā_{t−1}, ρ(history)). `act` takes only the observation and
 the history window — never e_t, the critic or the factor encoder μ — so a deployed policy cannot use privileged
-information. Evaluation, the learned attack, rendering and the export format (`reforma_jax.policy`) all act through
-this module.
+information. Evaluation, the learned attack and rendering act through this module; the export format
+(`reforma_jax.policy`) stores and loads a `Policy`.
 """
 
 from __future__ import annotations

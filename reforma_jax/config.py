@@ -26,6 +26,7 @@ class TrainConfig:
     task: str = "hover"
     method: str = "ppo"
     controller: str = "parity"  # SPEC §3: "parity" (the paper's environment) or "cascade"
+    physics: str = "rigid"  # SPEC §12: "rigid" (the free body in closed form) or "mjx" (mjx.step, the reference)
     seeds: int = 1  # independent runs, vmapped in one program
     seed: int = 0  # base PRNG seed
     total_steps: int = 10_000_000  # env steps per seed (rounded up to whole chunks)
@@ -107,7 +108,7 @@ class TrainConfig:
             over.setdefault("alpha_norm", max(hi, 1e-6))
         if history and self.has_adaptation:
             over.setdefault("history_len", int(self.history_len))
-        return tasks.task_config(self.task, controller=self.controller, **over)
+        return tasks.task_config(self.task, controller=self.controller, physics=self.physics, **over)
 
     @property
     def spec(self) -> methods.Method:

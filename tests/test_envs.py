@@ -54,7 +54,7 @@ def test_brax_env_under_brax_wrappers_flies_the_task_envs_episodes():
     """brax's VmapWrapper + EpisodeWrapper(T_max) + AutoResetWrapper on BraxQuadrotor give exactly the task env's
     episodes on the same keys: its rewards, flags and observations, and a new Table I drone every episode."""
     env = BraxQuadrotor("hover", episode_s=EPISODE_S, privileged="critic")
-    assert env.episode_length == T_EP and env.action_size == 4 and env.backend == "mjx"
+    assert env.episode_length == T_EP and env.action_size == 4 and env.backend == "rigid"
     assert env.observation_size == {"state": (20,), "privileged_state": (20 + P.PRIV_DIM,)}
     wrapped = brax_wrappers.wrap(env, episode_length=env.episode_length)
     (obs0, priv0), (obs, _, _, reward, term, trunc, mass) = _reference(0)

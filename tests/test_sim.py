@@ -1,4 +1,5 @@
-"""Simulator and controller: constants, hover, climb, both controller modes, settling, the cascade mixer."""
+"""Simulator and controller: constants, hover, climb, both controller modes, settling, the cascade mixer; the flight
+tests on both physics backends (SPEC §12; their agreement is tests/test_rigid.py)."""
 
 import math
 
@@ -10,6 +11,7 @@ import pytest
 from reforma_jax.sim import control as C
 from reforma_jax.sim import params as P
 from reforma_jax.sim import quadrotor as Q
+from reforma_jax.sim import rigid
 
 HOVER_POS = jnp.array([0.0, 0.0, 1.0])
 
@@ -44,63 +46,74 @@ def test_rpm_range():
     np.testing.assert_allclose(np.array(rpm_lo), C.MIN_RPM, rtol=1e-6)
 
 
-def _flight(mode, params, actions, hz=48):
+def _flight(mode, params, actions, hz=48, physics="rigid"):
     """Fly one drone from rest at (0, 0, 1) through a sequence of actions; returns per-step kinematics."""
-    cfg = Q.SimConfig(controller=mode, ctrl_hz=hz)
-    mx = Q.load_mjx_model()
+    cfg = Q.SimConfig(controller=mode, ctrl_hz=hz, physics=physics)
 
-    def run(params, actions):
-        m = Q.with_params(mx, params)
-        carry = (Q.init_data(mx, HOVER_POS), C.init_controller(jnp.zeros(3)))
+    def body(carry, a):
+        b, c, _ = Q.fly(cfg, *carry, params, a)
+        return (b, c), Q.kinematics(b)
 
-        def body(carry, a):
-            d, c, _ = Q.fly(cfg, m, *carry, params, a)
-            return (d, c), Q.kinematics(d)
-
-        return jax.lax.scan(body, carry, actions)[1]
-
-    return run(params, actions)
+    return jax.lax.scan(body, (rigid.at_rest(HOVER_POS), C.init_controller(jnp.zeros(3))), actions)[1]
 
 
-_flight_jit = jax.jit(_flight, static_argnums=(0, 3))
-_flight_batch = jax.jit(jax.vmap(_flight, in_axes=(None, 0, None, None)), static_argnums=(0, 3))
+_flight_jit = jax.jit(_flight, static_argnums=(0, 3, 4))
+_flight_batch = jax.jit(jax.vmap(_flight, in_axes=(None, 0, None, None, None)), static_argnums=(0, 3, 4))
 
 
+@pytest.mark.parametrize("physics", Q.PHYSICS)
 @pytest.mark.parametrize("mode", C.CONTROLLER_MODES)
-def test_hover_holds_and_climb_reaches_speed(mode):
+def test_hover_holds_and_climb_reaches_speed(mode, physics):
     """a = 0 holds the nominal drone to < 1 mm for 240 steps; a climb reaches v_z ≈ 0.25 m/s within 1 s."""
     acts = jnp.concatenate([jnp.zeros((240, 4)), jnp.tile(jnp.array([0.0, 0.0, 1.0, 1.0]), (48, 1))])
-    kin = _flight_jit(mode, P.nominal_params(), acts, 48)
+    kin = _flight_jit(mode, P.nominal_params(), acts, 48, physics)
     drift = np.abs(np.array(kin.pos[:240]) - np.array(HOVER_POS)).max()
     assert drift < 1e-3, drift
     assert abs(float(kin.vel[-1, 2]) - 0.25) < 0.01, kin.vel[-1]
 
 
+@pytest.mark.parametrize("physics", Q.PHYSICS)
+def test_hover_rpm_holds_the_body_at_rest(physics):
+    """HOVER_RPM on all four motors holds the nominal drone at rest: gravity and thrust cancel in either physics."""
+    cfg = Q.SimConfig(physics=physics)
+    rpm = jnp.full(4, P.HOVER_RPM, jnp.float32)
+    to, step, back = Q._physics(cfg, P.nominal_params())
+    b = back(jax.jit(lambda x: jax.lax.fori_loop(0, 240, lambda i, y: step(y, rpm), x))(to(rigid.at_rest(HOVER_POS))))
+    assert np.abs(np.array(b.pos) - np.array(HOVER_POS)).max() < 1e-5
+    assert np.abs(np.array(b.qvel)).max() < 1e-5
+    np.testing.assert_array_equal(np.array(b.ang_vel), 0.0)  # equal RPMs: exactly zero torque
+
+
 def test_30hz_also_flies():
-    kin = _flight_jit("parity", P.nominal_params(), jnp.tile(jnp.array([0.0, 0.0, 1.0, 1.0]), (30, 1)), 30)
+    kin = _flight_jit("parity", P.nominal_params(), jnp.tile(jnp.array([0.0, 0.0, 1.0, 1.0]), (30, 1)), 30, "rigid")
     assert abs(float(kin.vel[-1, 2]) - 0.25) < 0.01
 
 
-def test_jit_equals_nojit():
-    """The controller and the rotor wrench, compiled vs op by op (the MJX step is checked against MuJoCo below)."""
+@pytest.mark.parametrize("physics", Q.PHYSICS)
+def test_jit_equals_nojit(physics):
+    """The controller, the rotor wrench and one policy step of either physics, compiled vs op by op."""
     p = P.nominal_params()
-    R = C.quat_to_rotmat(jnp.array([0.99, 0.1, -0.05, 0.02]) / jnp.linalg.norm(jnp.array([0.99, 0.1, -0.05, 0.02])))
+    q = jnp.array([0.99, 0.1, -0.05, 0.02]) / jnp.linalg.norm(jnp.array([0.99, 0.1, -0.05, 0.02]))
+    R = C.quat_to_rotmat(q)
     c0 = C.init_controller(jnp.array([0.01, -0.02, 0.0]))
     a = jnp.array([0.3, -0.2, 0.5, 0.8])
+    body = rigid.BodyState(pos=HOVER_POS, quat=q, vel=jnp.array([0.1, -0.1, 0.05]), ang_vel=jnp.array([0.2, 0.1, -0.3]))
 
     def one(c):
         rpm, c = C.dsl_pid(c, R, jnp.array([0.1, -0.1, 0.05]), C.vel_target(a, 0.25), p.mass, 1 / 48)
-        return rpm, c, Q.rotor_wrench(rpm, p.arm)
+        return rpm, c, Q.rotor_wrench(rpm, p.arm), Q.fly(Q.SimConfig(physics=physics), body, c0, p, a)
 
     out_j = jax.jit(one)(c0)
     with jax.disable_jit():
         out_n = one(c0)
     for x, y in zip(jax.tree.leaves(out_j), jax.tree.leaves(out_n), strict=True):
-        np.testing.assert_allclose(np.array(x), np.array(y), rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(np.array(x), np.array(y), rtol=1e-5, atol=1e-7)
 
 
-def test_mjx_matches_native_mujoco():
-    """The MJX step with the wrench in xfrc_applied equals native MuJoCo (float64) stepping the same MJCF."""
+@pytest.mark.parametrize("physics", Q.PHYSICS)
+def test_physics_matches_native_mujoco(physics):
+    """Either physics' step with the rotor wrench equals native MuJoCo (float64) stepping the same MJCF with the
+    wrench in xfrc_applied."""
     import mujoco
 
     m = Q.load_mj_model()
@@ -116,13 +129,13 @@ def test_mjx_matches_native_mujoco():
         Rm = Rm.reshape(3, 3)
         d.xfrc_applied[b] = np.concatenate([Rm @ f_b, Rm @ t_b])
         mujoco.mj_step(m, d)
-    mx = Q.load_mjx_model()
-    step = jax.jit(lambda dd: Q.physics_step(Q.with_params(mx, p), dd, rpm, p))
-    dx = Q.init_data(mx, HOVER_POS)
+    to, step, back = Q._physics(Q.SimConfig(physics=physics), p)
+    x = to(rigid.at_rest(HOVER_POS))
+    step = jax.jit(step)
     for _ in range(10):
-        dx = step(dx)
-    np.testing.assert_allclose(np.array(dx.qpos), d.qpos, atol=1e-5)
-    np.testing.assert_allclose(np.array(dx.qvel), d.qvel, rtol=1e-3, atol=1e-4)
+        x = step(x, rpm)
+    np.testing.assert_allclose(np.array(back(x).qpos), d.qpos, atol=1e-5)
+    np.testing.assert_allclose(np.array(back(x).qvel), d.qvel, rtol=1e-3, atol=1e-4)
 
 
 def _table1(n, seed=1):
@@ -133,7 +146,7 @@ def _step_response(mode, n=200, hz=48):
     """Velocity step (x at full speed, 1 s) then stop (3 s) for `n` Table I drones."""
     acts = jnp.concatenate([jnp.tile(jnp.array([1.0, 0.0, 0.0, 1.0]), (hz, 1)), jnp.zeros((3 * hz, 4))])
     prm = _table1(n)
-    kin = _flight_batch(mode, prm, acts, hz)
+    kin = _flight_batch(mode, prm, acts, hz, "rigid")
     w = np.linalg.norm(np.array(kin.ang_vel), axis=-1)  # [n, T]
     residual = w[:, -hz:].max(axis=1)  # max |ω| over the last second
     return prm, residual, np.abs(np.array(kin.rpy[..., :2])).max(axis=(1, 2))
@@ -156,7 +169,7 @@ def test_cascade_settles_parity_keeps_oscillating():
     # Nominal drone: the reference keeps ~0.7 rad/s of residual oscillation at 48 Hz; the cascade settles.
     acts = jnp.concatenate([jnp.tile(jnp.array([1.0, 0.0, 0.0, 1.0]), (48, 1)), jnp.zeros((144, 4))])
     for mode, lo, hi in (("parity", 0.3, 3.0), ("cascade", 0.0, 0.05)):
-        kin = _flight_jit(mode, P.nominal_params(), acts, 48)
+        kin = _flight_jit(mode, P.nominal_params(), acts, 48, "rigid")
         r = np.linalg.norm(np.array(kin.ang_vel[-48:]), axis=-1).max()
         assert lo <= r <= hi, (mode, r)
 
@@ -182,7 +195,7 @@ def test_extreme_params_random_actions_finite():
     prm = jax.tree.map(lambda *x: jnp.stack(x), *corners)
     acts = jax.random.uniform(jax.random.PRNGKey(0), (96, 4), minval=-1, maxval=1)
     for mode in C.CONTROLLER_MODES:
-        kin = _flight_batch(mode, prm, acts, 48)
+        kin = _flight_batch(mode, prm, acts, 48, "rigid")
         assert all(np.isfinite(np.array(x)).all() for x in jax.tree.leaves(kin))
 
 
@@ -194,15 +207,17 @@ def test_vel_map_zero_guard_and_gradients():
                                [0.075, 0.0, 0.1], rtol=1e-6)  # direction normalized, |a[3]| magnitude
 
     # Finite gradients through a whole policy step (physics and controller), at a = 0 and a random action.
-    cfg, mx, p = Q.SimConfig(), Q.load_mjx_model(), P.nominal_params()
+    p = P.nominal_params()
+    for physics in Q.PHYSICS:
+        cfg = Q.SimConfig(physics=physics)
 
-    def loss(a):
-        d, _, _ = Q.fly(cfg, Q.with_params(mx, p), Q.init_data(mx, HOVER_POS), C.init_controller(jnp.zeros(3)), p, a)
-        return jnp.sum(d.qpos[:3] ** 2) + jnp.sum(d.qvel**2)
+        def loss(a, cfg=cfg):
+            b, _, _ = Q.fly(cfg, rigid.at_rest(HOVER_POS), C.init_controller(jnp.zeros(3)), p, a)
+            return jnp.sum(b.pos**2) + jnp.sum(b.qvel**2)
 
-    grad = jax.jit(jax.grad(loss))
-    for a in (jnp.zeros(4), jnp.array([0.4, -0.7, 0.2, 0.9])):
-        assert np.isfinite(np.array(grad(a))).all()
+        grad = jax.jit(jax.grad(loss))
+        for a in (jnp.zeros(4), jnp.array([0.4, -0.7, 0.2, 0.9])):
+            assert np.isfinite(np.array(grad(a))).all(), physics
 
 
 def test_ranges_validation():
@@ -216,6 +231,8 @@ def test_ranges_validation():
         Q.SimConfig(controller="pid")
     with pytest.raises(ValueError, match="multiple"):
         Q.SimConfig(ctrl_hz=50)
+    with pytest.raises(ValueError, match="physics 'bullet'; valid: rigid, mjx"):
+        Q.SimConfig(physics="bullet")
 
 
 def test_randomization_in_range_and_log_uniform():

@@ -114,7 +114,7 @@ def test_randomization_changes_trajectories_and_random_actions_finite():
     s, (r, term, _, _, pos, _) = _rollout(s0, acts, jnp.zeros((B, 4)), jnp.float32(0.0), NO_DIST)
     assert all(np.isfinite(np.array(x)).all() for x in jax.tree.leaves(s) if jnp.issubdtype(x.dtype, jnp.floating))
     # identical start and actions, different drones → different paths
-    same = s0.replace(data=jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape), s0.data),
+    same = s0.replace(sim=jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape), s0.sim),
                       obs=jnp.broadcast_to(s0.obs[:1], s0.obs.shape))
     up = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0, 1.0]), (T_CHUNK, B, 4))
     _, (_, _, _, _, pos, _) = ROLLOUT(same, up, jnp.zeros((B, 4)), jnp.float32(0.0), NO_DIST)
@@ -199,7 +199,7 @@ def test_a_scripted_straight_flight_of_the_nominal_drone_nears_the_oracle(task):
     v, f = P.speed_limit(P.MAX_SPEED_KMH0), env.cfg.sim.ctrl_hz
 
     def act(s):
-        pos = s.data.qpos[:3]
+        pos = s.sim.body.pos
         aim = jnp.where(env.cfg.gate & (pos[1] > via[1]), via, env.target) if env.cfg.gate else env.target
         d = aim - pos
         dist = jnp.linalg.norm(d)

@@ -90,7 +90,8 @@ class BraxQuadrotor(Env):
 
     @property
     def backend(self) -> str:
-        return "mjx"
+        """The physics that steps the drone: "rigid" (closed form) or "mjx" (SPEC §12)."""
+        return self.core.env.cfg.sim.physics
 
     # --- extras ----------------------------------------------------------------------------------------------
     @property

@@ -1,10 +1,14 @@
-"""The MJX quadrotor: MJCF loading, the rotor wrench (SPEC §2), drag (§4) and the policy-step substep loop.
+"""The quadrotor: MJCF loading, the rotor wrench (SPEC §2), drag (§4) and the policy-step substep loop.
 
-One policy step = `substeps` MJX physics steps (240 Hz) with the controller in the loop:
-``parity`` computes the RPMs once and holds them (zero-order hold, gym-pybullet-drones); ``cascade`` runs the
-attitude loop at every physics step. The per-env `DroneParams` enter through `body_mass` / `body_inertia` of
-the MJX model and through the wrench (arm, drag), so a batch of envs flies a batch of different drones with
-one compiled program.
+One policy step = `substeps` physics steps (240 Hz) with the controller in the loop: ``parity`` computes the
+RPMs once and holds them (zero-order hold, gym-pybullet-drones); ``cascade`` runs the attitude loop at every
+physics step. The state between policy steps is the drone's free body (`rigid.BodyState`), whichever physics
+steps it (SPEC §12):
+- ``rigid`` (default): the free body integrated in closed form (sim/rigid.py);
+- ``mjx``: `mjx.step` on an `mjx.Data` built from the body for the policy step, the per-env `DroneParams` in
+  `body_mass` / `body_inertia` of the MJX model: the reference the closed form is tested against.
+Either way a batch of envs flies a batch of different drones with one compiled program. The MJCF stays the one
+source of the nominal drone and of the scene (gate, floor) that the renderer draws.
 """
 
 from __future__ import annotations
@@ -23,6 +27,8 @@ from mujoco import mjx
 
 from reforma_jax.sim import control as C
 from reforma_jax.sim import params as P
+from reforma_jax.sim import rigid
+from reforma_jax.sim.rigid import BodyState
 
 
 def _asset(name: str) -> Path:
@@ -41,6 +47,11 @@ def _asset(name: str) -> Path:
 
 ASSET = _asset("quadrotor.xml")
 DRONE_BODY = "drone"
+PHYSICS = ("rigid", "mjx")  # SPEC §12
+# The simulator's version: part of every run config, result-store key and kept program, so that a result of one
+# simulator is never found for another. Bump it whenever a change to sim/ or to the env step changes a number.
+#   1: mjx.step, the env state carrying an mjx.Data;  2: the env state carries the free body; `physics` added.
+SIM_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,10 +61,13 @@ class SimConfig:
     physics_hz: int = 240
     ctrl_hz: int = 48  # policy rate; 30 Hz (gym-pybullet-drones main) works too
     controller: str = "parity"  # "parity" | "cascade" (SPEC §3)
+    physics: str = "rigid"  # "rigid" (closed form) | "mjx" (mjx.step, the reference) (SPEC §12)
 
     def __post_init__(self):
         if self.controller not in C.CONTROLLER_MODES:
             raise ValueError(f"unknown controller mode {self.controller!r}; valid: {', '.join(C.CONTROLLER_MODES)}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"unknown physics {self.physics!r}; valid: {', '.join(PHYSICS)}")
         if self.physics_hz <= 0 or self.ctrl_hz <= 0:
             raise ValueError(f"physics_hz and ctrl_hz must be positive, got {self.physics_hz}, {self.ctrl_hz}")
         if self.physics_hz % self.ctrl_hz:
@@ -100,7 +114,7 @@ def drone_body_id() -> int:
 
 @flax.struct.dataclass
 class Kinematics:
-    """What the controller and the task read off the MJX state (world frame)."""
+    """What the controller and the task read off the body (world frame)."""
 
     pos: jax.Array  # [3]
     quat: jax.Array  # [4] w, x, y, z
@@ -110,12 +124,11 @@ class Kinematics:
     ang_vel: jax.Array  # [3] world frame
 
 
-def kinematics(data: mjx.Data) -> Kinematics:
-    """Read pose and velocities of the free body (qvel's angular part is in the body frame)."""
-    quat = data.qpos[3:7]
-    R = C.quat_to_rotmat(quat)
-    return Kinematics(pos=data.qpos[:3], quat=quat, R=R, rpy=C.rotmat_to_rpy(R), vel=data.qvel[:3],
-                      ang_vel=R @ data.qvel[3:6])
+def kinematics(body: BodyState) -> Kinematics:
+    """Pose and velocities of the free body (its angular velocity is held in the body frame)."""
+    R = C.quat_to_rotmat(body.quat)
+    return Kinematics(pos=body.pos, quat=body.quat, R=R, rpy=C.rotmat_to_rpy(R), vel=body.vel,
+                      ang_vel=R @ body.ang_vel)
 
 
 def with_params(mx: mjx.Model, params: P.DroneParams) -> mjx.Model:
@@ -143,9 +156,20 @@ def rotor_wrench(rpm: jax.Array, arm: jax.Array) -> tuple[jax.Array, jax.Array]:
     return force, torque
 
 
+def mjx_data(mx: mjx.Model, body: BodyState) -> mjx.Data:
+    """An `mjx.Data` of the MJCF holding `body` (nothing else of a contact-free free body's data carries over a
+    step: `mjx.step` recomputes the rest from qpos and qvel)."""
+    data = mjx.make_data(mx, device=mjx_device())
+    return data.replace(qpos=body.qpos.astype(data.qpos.dtype), qvel=body.qvel.astype(data.qvel.dtype))
+
+
+def body_of(data: mjx.Data) -> BodyState:
+    return rigid.from_q(data.qpos, data.qvel)
+
+
 def physics_step(mx: mjx.Model, data: mjx.Data, rpm: jax.Array, params: P.DroneParams) -> mjx.Data:
     """One 240 Hz MJX step with the rotor wrench and drag written to `xfrc_applied` (world frame, at the CoM)."""
-    kin = kinematics(data)
+    kin = kinematics(body_of(data))
     f_b, t_b = rotor_wrench(rpm, params.arm)
     force = kin.R @ f_b - params.drag * params.mass * kin.vel
     wrench = jnp.concatenate([force, kin.R @ t_b])
@@ -153,41 +177,45 @@ def physics_step(mx: mjx.Model, data: mjx.Data, rpm: jax.Array, params: P.DroneP
     return mjx.step(mx, data)
 
 
+def rigid_step(body: BodyState, rpm: jax.Array, params: P.DroneParams, h: float) -> BodyState:
+    """One physics step of the free body in closed form under the rotor wrench and drag (SPEC §12)."""
+    f_b, t_b = rotor_wrench(rpm, params.arm)
+    return rigid.substep(body, C.quat_to_rotmat(body.quat), f_b, t_b, params, h)
+
+
+def _physics(cfg: SimConfig, params: P.DroneParams):
+    """(to, step, back) of `cfg.physics`: the physics state a policy step carries through its substeps, made from
+    the body and read back into one (`back` also serves the cascade's attitude loop at every substep)."""
+    if cfg.physics == "mjx":
+        mx = with_params(load_mjx_model(cfg.physics_hz), params)
+        return (lambda b: mjx_data(mx, b)), (lambda d, rpm: physics_step(mx, d, rpm, params)), body_of
+    ident = lambda b: b  # noqa: E731
+    return ident, (lambda b, rpm: rigid_step(b, rpm, params, cfg.dt_phys)), ident
+
+
 def fly(
-    cfg: SimConfig, mx: mjx.Model, data: mjx.Data, ctrl: C.ControllerState, params: P.DroneParams,
-    action: jax.Array,
-) -> tuple[mjx.Data, C.ControllerState, jax.Array]:
+    cfg: SimConfig, body: BodyState, ctrl: C.ControllerState, params: P.DroneParams, action: jax.Array,
+) -> tuple[BodyState, C.ControllerState, jax.Array]:
     """One policy step: executed action ā → VEL target → controller → `substeps` physics steps.
 
-    `mx` must already carry `params` (see `with_params`). Returns (data, controller state, last RPMs [4]).
+    Returns (body, controller state, last RPMs [4]).
     """
-    kin = kinematics(data)
+    to, step, back = _physics(cfg, params)
+    kin = kinematics(body)
     v_target = C.vel_target(action, P.speed_limit(params.max_speed_kmh))
     if cfg.controller == "parity":
         rpm, ctrl = C.dsl_pid(ctrl, kin.R, kin.vel, v_target, params.mass, cfg.dt_ctrl)
-
-        def sub(d, _):
-            return physics_step(mx, d, rpm, params), None
-
-        data, _ = jax.lax.scan(sub, data, None, length=cfg.substeps)
-        return data, ctrl, rpm
+        state, _ = jax.lax.scan(lambda x, _: (step(x, rpm), None), to(body), None, length=cfg.substeps)
+        return back(state), ctrl, rpm
 
     thrust_pwm, R_d, ctrl = C.position_stage(ctrl, kin.R, kin.vel, v_target, kin.rpy[2], params.mass, cfg.dt_ctrl)
     scale = C.torque_scale(params)
 
     def sub_cascade(carry, _):
-        d, c, _ = carry
-        R = kinematics(d).R
+        x, c, _ = carry
+        R = C.quat_to_rotmat(back(x).quat)
         rpm, c = C.attitude_stage(c, thrust_pwm, R_d, R, cfg.dt_phys, gain_scale=scale, desaturate=True)
-        return (physics_step(mx, d, rpm, params), c, rpm), None
+        return (step(x, rpm), c, rpm), None
 
-    (data, ctrl, rpm), _ = jax.lax.scan(sub_cascade, (data, ctrl, jnp.zeros(4)), None, length=cfg.substeps)
-    return data, ctrl, rpm
-
-
-def init_data(mx: mjx.Model, pos: jax.Array, quat: jax.Array | None = None) -> mjx.Data:
-    """MJX data at rest at `pos` (identity attitude unless `quat` is given)."""
-    quat = jnp.array([1.0, 0.0, 0.0, 0.0]) if quat is None else quat
-    data = mjx.make_data(mx, device=mjx_device())
-    return data.replace(qpos=jnp.concatenate([pos, quat]).astype(data.qpos.dtype),
-                        qvel=jnp.zeros_like(data.qvel))
+    (state, ctrl, rpm), _ = jax.lax.scan(sub_cascade, (to(body), ctrl, jnp.zeros(4)), None, length=cfg.substeps)
+    return back(state), ctrl, rpm

@@ -1,9 +1,14 @@
 """The quadrotor task env: pure `reset(key) → state` and `step(state, a^p, …) → state` (brax/Playground style).
 
-`EnvState` carries everything (MJX data, controller state, the episode's drone and α, the executed action
-ā_{t−1}, counters, metrics); one env is unbatched — vmap it. Episodes end in termination (failure: no
-bootstrap, remaining steps earn 0) or truncation (time limit: bootstrap); `step` then auto-resets with a newly
-drawn drone, and keeps the pre-reset observation in `final_obs`/`final_priv` so a learner can bootstrap it.
+`EnvState` carries the simulator's state (`SimState`: the free body, the controller's memory, the RPMs), the
+episode's drone and α, the executed action ā_{t−1}, counters and metrics; one env is unbatched — vmap it. The
+step is an ordered pipeline of pure stages (crazyflow's `step_pipeline`):
+
+    executed action → fly → observe → failure → reward → auto-reset → history
+
+Episodes end in termination (failure: no bootstrap, remaining steps earn 0) or truncation (time limit:
+bootstrap); the step then auto-resets with a newly drawn drone, and keeps the pre-reset observation in
+`final_obs`/`final_priv` so a learner can bootstrap it.
 """
 
 from __future__ import annotations
@@ -13,11 +18,11 @@ import dataclasses
 import flax.struct
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
 from reforma_jax.sim import control as C
 from reforma_jax.sim import params as P
 from reforma_jax.sim import quadrotor as Q
+from reforma_jax.sim import rigid
 from reforma_jax.tasks import disturbances as D
 from reforma_jax.tasks import gate as G
 from reforma_jax.tasks import history as Hist
@@ -72,9 +77,17 @@ class TaskConfig:
 
 
 @flax.struct.dataclass
+class SimState:
+    """What the simulator carries from one policy step to the next."""
+
+    body: Q.BodyState  # the free body (pos, quat, velocities): MuJoCo's qpos / qvel
+    ctrl: C.ControllerState  # DSLPIDControl's integrals and last attitude
+    rpm: jax.Array  # [4] the last motor command
+
+
+@flax.struct.dataclass
 class EnvState:
-    data: mjx.Data
-    ctrl: C.ControllerState
+    sim: SimState
     params: P.DroneParams  # this episode's drone
     alpha: jax.Array  # this episode's adversary strength (used when the step gets an adversary action)
     key: jax.Array  # for the next reset and for disturbance noise
@@ -84,7 +97,6 @@ class EnvState:
     prev_state: jax.Array  # [STATE_DIM] s_{t−1} (= s_t at the episode start)
     last_ap: jax.Array  # [4] a^p_{t−1} (the protagonist's own, undisturbed action)
     last_action: jax.Array  # [4] ā_{t−1}, the executed (attacked) action
-    rpm: jax.Array  # [4] last motor command
     reward: jax.Array
     terminated: jax.Array  # failure this step
     truncated: jax.Array  # time limit this step
@@ -115,12 +127,10 @@ def state_vector(kin: Q.Kinematics) -> jax.Array:
 
 
 class Env:
-    """A task bound to its compiled-once MJX model. Methods are pure; vmap them over envs."""
+    """A task as an env. Methods are pure; vmap them over envs."""
 
     def __init__(self, cfg: TaskConfig):
         self.cfg = cfg
-        self.mx = Q.load_mjx_model(cfg.sim.physics_hz)
-        self.data0 = mjx.make_data(self.mx, device=Q.mjx_device())
         self.target = jnp.asarray(cfg.target, jnp.float32)
         self.gate = G.gate_geometry() if cfg.gate else None
         self.reward_fn = REWARDS[cfg.reward]
@@ -150,18 +160,17 @@ class Env:
         alpha = jax.random.uniform(k_alpha, (), minval=cfg.alpha_range[0], maxval=cfg.alpha_range[1])
         h = cfg.start_halfwidth
         pos = jnp.asarray(cfg.start_center, jnp.float32) + jax.random.uniform(k_pos, (3,), minval=-h, maxval=h)
-        data = self.data0.replace(qpos=jnp.concatenate([pos, jnp.array([1.0, 0.0, 0.0, 0.0])]),
-                                  qvel=jnp.zeros_like(self.data0.qvel))
-        kin = Q.kinematics(data)
+        body = rigid.at_rest(pos)
+        kin = Q.kinematics(body)
         s = state_vector(kin)
         zero4 = jnp.zeros(ACT_DIM, jnp.float32)
         obs = jnp.concatenate([s, zero4])
         priv = P.privileged_vector(params, alpha, cfg.ranges, cfg.alpha_norm)
         f0 = jnp.float32(0.0)
         return EnvState(
-            data=data, ctrl=C.init_controller(kin.rpy), params=params, alpha=alpha, key=k_next,
-            t=jnp.int32(0), obs=obs, priv=priv, prev_state=s, last_ap=zero4, last_action=zero4,
-            rpm=jnp.zeros(4, jnp.float32), reward=f0, terminated=jnp.bool_(False), truncated=jnp.bool_(False),
+            sim=SimState(body=body, ctrl=C.init_controller(kin.rpy), rpm=jnp.zeros(4, jnp.float32)),
+            params=params, alpha=alpha, key=k_next, t=jnp.int32(0), obs=obs, priv=priv, prev_state=s,
+            last_ap=zero4, last_action=zero4, reward=f0, terminated=jnp.bool_(False), truncated=jnp.bool_(False),
             final_obs=obs, final_priv=priv, metrics={"episode_return": f0, "last_return": f0},
             history=Hist.write(jnp.zeros((cfg.history_len, Hist.HIST_DIM), jnp.float32), jnp.int32(0),
                                Hist.entry(obs, zero4)),
@@ -197,50 +206,78 @@ class Env:
         cfg = self.cfg
         key, k_dist = jax.random.split(state.key)
         a_p = jnp.asarray(action, jnp.float32)
-        a_exec = a_p if disturbance is None else D.disturb(a_p, disturbance, k_dist)
-        if adv_action is not None:
-            a_exec = D.nr_mdp_mix(a_exec, adv_action, state.alpha if alpha is None else alpha_at(alpha, state.t))
-
-        prev_pos = state.data.qpos[:3]
-        mx = Q.with_params(self.mx, state.params)
-        data, ctrl, rpm = Q.fly(cfg.sim, mx, state.data, state.ctrl, state.params, a_exec)
-        kin = Q.kinematics(data)
-        s = state_vector(kin)
-
-        failed = (jnp.abs(kin.pos[0]) > cfg.xy_limit) | (jnp.abs(kin.pos[1]) > cfg.xy_limit)
-        failed |= (kin.pos[2] > cfg.z_max) | (kin.pos[2] < cfg.z_min)
-        failed |= (jnp.abs(kin.rpy[0]) > cfg.tilt_limit) | (jnp.abs(kin.rpy[1]) > cfg.tilt_limit)
-        failed |= ~jnp.all(jnp.isfinite(s))
-        if self.gate is not None:
-            failed |= G.gate_failure(prev_pos, kin.pos, state.params.arm, self.gate)
-        t = state.t + 1
-        truncated = (t >= cfg.max_steps) & ~failed
+        a_exec = executed_action(state, a_p, adv_action, alpha, disturbance, k_dist)
+        sim = fly(cfg.sim, state.sim, state.params, a_exec)
+        kin, s = observe(sim)
+        failed = failure(cfg, self.gate, state.sim.body.pos, kin, s, state.params)
         reward = jnp.where(failed, 0.0, self.reward_fn(kin.pos, self.target))
-        ep_return = state.metrics["episode_return"] + reward
-        done = failed | truncated
-
-        obs = jnp.concatenate([s, a_exec])
-        stepped = state.replace(
-            data=data, ctrl=ctrl, key=key, t=t, obs=obs, prev_state=state.obs[:STATE_DIM],
-            last_ap=a_p, last_action=a_exec, rpm=rpm, reward=reward, terminated=failed, truncated=truncated,
-            final_obs=obs, final_priv=state.priv,
-            metrics={"episode_return": ep_return,
-                     "last_return": jnp.where(done, ep_return / cfg.max_steps, state.metrics["last_return"])},
-        )
+        out = record(cfg, state, sim, key, s, a_p, a_exec, reward, failed)
         if auto_reset:
-            # A new drone, start and α; keep this step's reward/flags and the pre-reset observation.
-            fresh = self.reset(key)
-            fresh = fresh.replace(
-                reward=reward, terminated=failed, truncated=truncated, final_obs=obs, final_priv=state.priv,
-                metrics={"episode_return": jnp.float32(0.0), "last_return": stepped.metrics["last_return"]},
-            )
-            # The history is left out of the select (it would copy the whole buffer every step): the new entry
-            # goes to index t mod H of the old buffer, and after a reset (t = 0) `history.window` masks the rest.
-            out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh.replace(history=None),
-                               stepped.replace(history=None))
-        else:
-            out = stepped
+            out = reset_done(out, self.reset(key))
         if alpha is not None and jnp.ndim(alpha) == 1:  # a schedule: the next step's α, in e_t too
             out = self.with_alpha(out, alpha_at(alpha, out.t))
         return out.replace(history=Hist.write(state.history, out.t, Hist.entry(out.obs, out.last_ap)))
 
+
+# --- the step's stages (pure; one env) -------------------------------------------------------------------------
+def executed_action(state: EnvState, a_p: jax.Array, adv_action: jax.Array | None, alpha: jax.Array | None,
+                    disturbance: D.Disturbance | None, key: jax.Array) -> jax.Array:
+    """ā: a^p, disturbed (evaluation), then mixed with the adversary's a^a by eq. 2 (SPEC §6)."""
+    a_exec = a_p if disturbance is None else D.disturb(a_p, disturbance, key)
+    if adv_action is not None:
+        a_exec = D.nr_mdp_mix(a_exec, adv_action, state.alpha if alpha is None else alpha_at(alpha, state.t))
+    return a_exec
+
+
+def fly(cfg: Q.SimConfig, sim: SimState, params: P.DroneParams, a_exec: jax.Array) -> SimState:
+    """ā → VEL target → controller → `substeps` physics steps (sim/quadrotor.py)."""
+    body, ctrl, rpm = Q.fly(cfg, sim.body, sim.ctrl, params, a_exec)
+    return SimState(body=body, ctrl=ctrl, rpm=rpm)
+
+
+def observe(sim: SimState) -> tuple[Q.Kinematics, jax.Array]:
+    """The body's kinematics and s_t [16]."""
+    kin = Q.kinematics(sim.body)
+    return kin, state_vector(kin)
+
+
+def failure(cfg: TaskConfig, gate: G.GateGeometry | None, prev_pos: jax.Array, kin: Q.Kinematics, s: jax.Array,
+            params: P.DroneParams) -> jax.Array:
+    """Out of the box, too tilted, non-finite, or (gate task) through the frame or around the opening."""
+    failed = (jnp.abs(kin.pos[0]) > cfg.xy_limit) | (jnp.abs(kin.pos[1]) > cfg.xy_limit)
+    failed |= (kin.pos[2] > cfg.z_max) | (kin.pos[2] < cfg.z_min)
+    failed |= (jnp.abs(kin.rpy[0]) > cfg.tilt_limit) | (jnp.abs(kin.rpy[1]) > cfg.tilt_limit)
+    failed |= ~jnp.all(jnp.isfinite(s))
+    if gate is not None:
+        failed |= G.gate_failure(prev_pos, kin.pos, params.arm, gate)
+    return failed
+
+
+def record(cfg: TaskConfig, state: EnvState, sim: SimState, key: jax.Array, s: jax.Array, a_p: jax.Array,
+           a_exec: jax.Array, reward: jax.Array, failed: jax.Array) -> EnvState:
+    """The stepped state: counters, flags, observation (s_t, ā_{t−1}) and the running return."""
+    t = state.t + 1
+    truncated = (t >= cfg.max_steps) & ~failed
+    ep_return = state.metrics["episode_return"] + reward
+    obs = jnp.concatenate([s, a_exec])
+    return state.replace(
+        sim=sim, key=key, t=t, obs=obs, prev_state=state.obs[:STATE_DIM], last_ap=a_p, last_action=a_exec,
+        reward=reward, terminated=failed, truncated=truncated, final_obs=obs, final_priv=state.priv,
+        metrics={"episode_return": ep_return,
+                 "last_return": jnp.where(failed | truncated, ep_return / cfg.max_steps,
+                                          state.metrics["last_return"])},
+    )
+
+
+def reset_done(stepped: EnvState, fresh: EnvState) -> EnvState:
+    """Auto-reset: where the episode ended, a fresh episode (new drone, start and α) that keeps this step's reward,
+    flags and pre-reset observation; elsewhere the stepped state. The history is left out of the select (it would
+    copy the whole buffer every step): the caller writes the new entry at index t mod H of the old buffer, and after
+    a reset (t = 0) `history.window` masks the rest."""
+    fresh = fresh.replace(
+        reward=stepped.reward, terminated=stepped.terminated, truncated=stepped.truncated,
+        final_obs=stepped.final_obs, final_priv=stepped.final_priv,
+        metrics={"episode_return": jnp.float32(0.0), "last_return": stepped.metrics["last_return"]},
+    )
+    return jax.tree.map(lambda a, b: jnp.where(stepped.done, a, b), fresh.replace(history=None),
+                        stepped.replace(history=None))

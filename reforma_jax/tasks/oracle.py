@@ -48,7 +48,7 @@ def episode_oracle(env: Env, keys: jax.Array) -> np.ndarray:
     if cfg.reward != "distance":
         raise ValueError(f"the oracle return is defined for the distance reward, not {cfg.reward!r}")
     s = jax.jit(jax.vmap(env.reset))(keys)
-    start = np.asarray(s.data.qpos[:, :3], np.float64)
+    start = np.asarray(s.sim.body.pos, np.float64)
     speed = np.asarray(P.speed_limit(s.params.max_speed_kmh), np.float64)
     target = np.asarray(cfg.target, np.float64)
     via = None

@@ -62,8 +62,10 @@ def quat_mul(u: jax.Array, v: jax.Array) -> jax.Array:
 
 
 def _normalize(x: jax.Array) -> tuple[jax.Array, jax.Array]:
-    # MJX's normalize_with_norm: a zero vector stays zero (its axis is never used: the angle is 0 too).
-    n = jnp.sqrt(jnp.sum(x * x))
+    # MJX's normalize_with_norm: a zero vector stays zero (its axis is never used: the angle is 0 too). The norm is
+    # never taken at 0 (double where), so its gradient stays finite at rest.
+    sq = jnp.sum(x * x)
+    n = jnp.where(sq > 0.0, jnp.sqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)
     return x / (n + 1e-6 * (n == 0.0)), n
 
 

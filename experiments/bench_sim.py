@@ -1,11 +1,18 @@
-"""Simulator throughput: the task env (controller + Table I randomization + auto-reset in the loop) at 1k, 16k and
-65k envs, the raw MJX free body (same MJCF, constant hover wrench, no controller) for the overhead ratio, and the
-same MJCF stepped by native MuJoCo on the CPU (`mujoco.rollout`, all cores) as the side-by-side peer.
+"""Simulator throughput, side by side in one process: the task env, its physics alone under both backends, the env
+step's stages, and crazyflow (the JAX simulator of the gym-pybullet-drones lab) when it is importable.
 
-    PYTHONUNBUFFERED=1 python experiments/bench_sim.py [--envs 1024,16384,65536] [--steps 100] [--out DIR]
+    PYTHONUNBUFFERED=1 python experiments/bench_sim.py [--envs 65536,262144] [--steps 100] [--out DIR]
 
-Prints a table last; writes bench_sim.json to --out. Numbers are medians of --repeats timed calls after one
-compiling call. Physics steps = env steps × substeps (5 at 240/48 Hz).
+Rows (one env step = one 48 Hz policy step = 5 physics steps at 240 Hz; every row is one compiled program that
+scans `--steps` env steps over all envs, timed as the median of `--repeats` calls after a compiling one):
+- env (rigid | mjx): `jax.vmap(env.step)` of the hover task with the parity controller, Table I drones, the
+  reward, the failure checks and the auto-reset, under each physics (SPEC §12);
+- physics ×5 (mjx | rigid): the rotor wrench, drag and the integrator alone, RPMs held;
+- with --stages: the rigid env without the auto-reset and the controller + physics alone (`Q.fly`), so the step
+  splits into physics, controller, the rest of the step, and the auto-reset;
+- crazyflow: `Sim(drone="cf2x_L250", dynamics="first_principles", control="state", freq=240, state_freq=48,
+  attitude_freq=240)`, `state_control` then `step(5)` per env step, scanned in one program like ours.
+Prints a table last; writes bench_sim.json (the rows, versions, device) to --out.
 """
 
 from __future__ import annotations
@@ -19,15 +26,15 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import mujoco
-import numpy as np
-from mujoco import mjx
-from mujoco import rollout as mj_rollout
 
 from reforma_jax import tasks
+from reforma_jax.runlog import versions
+from reforma_jax.sim import control as C
 from reforma_jax.sim import params as P
 from reforma_jax.sim import quadrotor as Q
-from reforma_jax.train import versions
+from reforma_jax.sim import rigid
+
+SUBSTEPS = 5
 
 
 def _time(fn, *args, repeats: int) -> tuple[float, float]:
@@ -42,103 +49,133 @@ def _time(fn, *args, repeats: int) -> tuple[float, float]:
     return statistics.median(ts), compile_s
 
 
-def bench_env(n: int, steps: int, controller: str, repeats: int) -> dict:
-    env = tasks.make("hover", controller=controller)
+def _row(what: str, n: int, steps: int, dt: float, compile_s: float) -> dict:
+    return {"what": what, "envs": n, "env_steps_per_s": n * steps / dt, "seconds": dt, "compile_s": compile_s}
+
+
+def _command(t: jax.Array) -> jax.Array:
+    """A cheap time-varying action, so the controller and the attitude loop are exercised."""
+    return jnp.stack([jnp.sin(0.1 * t), jnp.cos(0.07 * t), 0.5 * jnp.sin(0.05 * t), jnp.float32(1.0)])
+
+
+def bench_env(n: int, steps: int, physics: str, repeats: int, auto_reset: bool = True) -> dict:
+    env = tasks.make("hover", physics=physics)
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), n))
 
     @jax.jit
     def run(states):
         def body(s, t):
-            # A cheap time-varying command so the controller and attitude loop are exercised.
-            a = jnp.stack([jnp.sin(0.1 * t), jnp.cos(0.07 * t), 0.5 * jnp.sin(0.05 * t), jnp.float32(1.0)])
-            return jax.vmap(env.step, in_axes=(0, None))(s, a), None
+            return jax.vmap(lambda x: env.step(x, _command(t), auto_reset=auto_reset))(s), None
 
         return jax.lax.scan(body, states, jnp.arange(steps, dtype=jnp.float32))[0].obs
 
-    dt, c = _time(run, states, repeats=repeats)
-    sub = env.cfg.sim.substeps
-    return {"what": f"env ({controller})", "envs": n, "env_steps_per_s": n * steps / dt,
-            "physics_steps_per_s": n * steps * sub / dt, "compile_s": c}
+    what = f"env ({physics})" + ("" if auto_reset else ", no auto-reset")
+    return _row(what, n, steps, *_time(run, states, repeats=repeats))
 
 
-def bench_raw_mjx(n: int, steps: int, repeats: int) -> dict:
-    mx = Q.load_mjx_model()
-    p = P.nominal_params()
-    wrench = jnp.zeros((mx.nbody, 6)).at[Q.drone_body_id(), 2].set(P.MASS0 * P.GRAVITY)
-    d0 = Q.init_data(mx, jnp.array([0.0, 0.0, 1.0])).replace(xfrc_applied=wrench)
-    data = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), d0)
-    m = Q.with_params(mx, p)
+def _drones(n: int):
+    prm = jax.vmap(lambda k: P.sample_params(k, P.Ranges()))(jax.random.split(jax.random.PRNGKey(1), n))
+    bodies = jax.vmap(lambda _: rigid.at_rest(jnp.array([0.0, 0.0, 1.0])))(jnp.arange(n))
+    return prm, bodies
+
+
+def bench_fly(n: int, steps: int, repeats: int) -> dict:
+    """The controller (parity) and the rigid physics: `Q.fly` alone, no task."""
+    cfg = Q.SimConfig(physics="rigid")
+    prm, bodies = _drones(n)
+    ctrl = jax.vmap(lambda _: C.init_controller(jnp.zeros(3)))(jnp.arange(n))
+
+    @jax.jit
+    def run(bodies, ctrl):
+        def body(carry, t):
+            b, c = jax.vmap(lambda b, c, p: Q.fly(cfg, b, c, p, _command(t))[:2])(*carry, prm)
+            return (b, c), None
+
+        return jax.lax.scan(body, (bodies, ctrl), jnp.arange(steps, dtype=jnp.float32))[0][0].pos
+
+    return _row("controller + physics (rigid)", n, steps, *_time(run, bodies, ctrl, repeats=repeats))
+
+
+def bench_physics(n: int, steps: int, physics: str, repeats: int) -> dict:
+    """The wrench, drag and integrator alone, each drone at its hover RPM: `steps` × 5 physics steps."""
+    cfg = Q.SimConfig(physics=physics)
+    prm, bodies = _drones(n)
+    rpm = jnp.broadcast_to(jnp.sqrt(prm.mass * P.GRAVITY / (4 * P.KF))[:, None], (n, 4))
+
+    @jax.jit
+    def run(bodies):
+        def one(b, p, r):
+            to, step, back = Q._physics(cfg, p)
+            return back(jax.lax.fori_loop(0, steps * SUBSTEPS, lambda i, x: step(x, r), to(b)))
+
+        return jax.vmap(one)(bodies, prm, rpm).pos
+
+    return _row(f"physics x{SUBSTEPS} ({physics})", n, steps, *_time(run, bodies, repeats=repeats))
+
+
+def bench_crazyflow(n: int, steps: int, repeats: int) -> dict | None:
+    try:
+        from crazyflow.sim import Sim
+        from crazyflow.sim import functional as F
+    except Exception as e:  # not installed, or its dependencies missing: the row is left out, with the reason
+        print(f"crazyflow: not importable ({type(e).__name__}: {e})", flush=True)
+        return None
+    sim = Sim(n_worlds=n, n_drones=1, drone="cf2x_L250", dynamics="first_principles", control="state", freq=240,
+              state_freq=48, attitude_freq=240, device=jax.default_backend())
+    step = sim.build_step_fn()
 
     @jax.jit
     def run(data):
-        return jax.lax.scan(lambda d, _: (jax.vmap(lambda x: mjx.step(m, x))(d), None), data, None,
-                            length=steps * 5)[0].qpos
+        def body(d, t):
+            cmd = jnp.zeros((n, 1, 16)).at[..., 3:6].set(0.25 * _command(t)[:3])  # a velocity command
+            return step(F.state_control(d, cmd), SUBSTEPS), None
 
-    dt, c = _time(run, data, repeats=repeats)
-    return {"what": "raw MJX free body", "envs": n, "env_steps_per_s": n * steps / dt,
-            "physics_steps_per_s": n * steps * 5 / dt, "compile_s": c}
+        return jax.lax.scan(body, data, jnp.arange(steps, dtype=jnp.float32))[0].states.pos
 
+    import crazyflow
 
-def bench_native(n: int, steps: int, repeats: int) -> dict:
-    m = Q.load_mj_model()
-    nthread = os.cpu_count() or 1
-    datas = [mujoco.MjData(m) for _ in range(nthread)]
-    d = mujoco.MjData(m)
-    d.qpos[:3] = [0.0, 0.0, 1.0]
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    state0 = np.zeros(mujoco.mj_stateSize(m, spec))
-    mujoco.mj_getState(m, d, state0, spec)
-    xfrc = np.zeros((m.nbody, 6))
-    xfrc[Q.drone_body_id(), 2] = P.MASS0 * P.GRAVITY
-    nphys = steps * 5
-    control = np.tile(xfrc.reshape(1, 1, -1), (n, nphys, 1))
-    initial = np.tile(state0, (n, 1))
-    state = np.zeros((n, nphys, state0.size))
-    sens = np.zeros((n, nphys, max(m.nsensordata, 1)))
-    ts = []
-    for i in range(repeats + 1):
-        t0 = time.perf_counter()
-        mj_rollout.rollout(m, datas, initial, control, control_spec=mujoco.mjtState.mjSTATE_XFRC_APPLIED,
-                           state=state, sensordata=sens[..., : m.nsensordata] if m.nsensordata else None,
-                           persistent_pool=True)
-        if i:
-            ts.append(time.perf_counter() - t0)
-    dt = statistics.median(ts)
-    return {"what": f"native MuJoCo rollout ({nthread} CPU threads)", "envs": n, "env_steps_per_s": n * steps / dt,
-            "physics_steps_per_s": n * nphys / dt, "compile_s": 0.0}
+    row = _row("crazyflow", n, steps, *_time(run, sim.data, repeats=repeats))
+    return row | {"version": getattr(crazyflow, "__version__", "0.4.0")}
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--envs", default="1024,16384,65536")
-    ap.add_argument("--steps", type=int, default=100, help="policy steps per timed call")
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--native-envs", type=int, default=1024)
-    ap.add_argument("--out", default=os.environ.get("OUT", "."))
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--envs", default="65536,262144", help="comma-separated env counts")
+    ap.add_argument("--steps", type=int, default=100, help="env steps per timed call")
+    ap.add_argument("--repeats", type=int, default=5, help="timed calls per row (the median is reported)")
+    ap.add_argument("--stages", action="store_true", help="also time the rigid env's stages (see the docstring)")
+    ap.add_argument("--no-mjx", action="store_true", help="leave out the mjx rows (slow to compile on a CPU)")
+    ap.add_argument("--out", default=os.environ.get("OUT", "."), help="folder for bench_sim.json")
     args = ap.parse_args()
-    envs = [int(x) for x in args.envs.split(",")]
     rows = []
-    for n in envs:
-        for ctrl in ("parity", "cascade"):
-            rows.append(bench_env(n, args.steps, ctrl, args.repeats))
-            print(rows[-1], flush=True)
-        rows.append(bench_raw_mjx(n, args.steps, args.repeats))
-        print(rows[-1], flush=True)
-    rows.append(bench_native(args.native_envs, args.steps, args.repeats))
-    print(rows[-1], flush=True)
-    native = rows[-1]["physics_steps_per_s"]
-    out = {"versions": versions(), "cpu_count": os.cpu_count(), "rows": rows}
+
+    def add(row):
+        if row is not None:
+            rows.append(row)
+            print({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+
+    for n in (int(x) for x in args.envs.split(",")):
+        add(bench_env(n, args.steps, "rigid", args.repeats))
+        if not args.no_mjx:
+            add(bench_env(n, args.steps, "mjx", args.repeats))
+            add(bench_physics(n, args.steps, "mjx", args.repeats))
+        add(bench_physics(n, args.steps, "rigid", args.repeats))
+        if args.stages:
+            add(bench_env(n, args.steps, "rigid", args.repeats, auto_reset=False))
+            add(bench_fly(n, args.steps, args.repeats))
+        add(bench_crazyflow(n, args.steps, args.repeats))
+    device = jax.devices()[0].device_kind
+    out = {"device": device, "versions": versions(), "cpu_count": os.cpu_count(), "steps": args.steps,
+           "repeats": args.repeats, "date": time.strftime("%Y-%m-%d"), "rows": rows}
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "bench_sim.json").write_text(json.dumps(out, indent=2))
-    print(f"\ndevice: {jax.devices()[0].device_kind}; jax {jax.__version__}; mujoco {mujoco.__version__}")
-    print("| what | envs | env steps/s | physics steps/s | vs raw MJX | vs native CPU | compile s |")
-    print("|---|---|---|---|---|---|---|")
-    raw = {r["envs"]: r["physics_steps_per_s"] for r in rows if r["what"] == "raw MJX free body"}
+    print(f"\ndevice: {device}; jax {jax.__version__}; {time.strftime('%Y-%m-%d')}")
+    print("| what | envs | env steps/s | vs env (rigid) | compile s |")
+    print("|---|---|---|---|---|")
+    base = {r["envs"]: r["env_steps_per_s"] for r in rows if r["what"] == "env (rigid)"}
     for r in rows:
-        rr = raw.get(r["envs"])
-        vs_raw = f"{r['physics_steps_per_s'] / rr:.2f}" if rr and not r["what"].startswith("native") else "-"
-        print(f"| {r['what']} | {r['envs']} | {r['env_steps_per_s']:.3g} | {r['physics_steps_per_s']:.3g} | "
-              f"{vs_raw} | {r['physics_steps_per_s'] / native:.1f}x | {r['compile_s']:.1f} |")
+        print(f"| {r['what']} | {r['envs']} | {r['env_steps_per_s']:.3g} | "
+              f"{r['env_steps_per_s'] / base[r['envs']]:.2f} | {r['compile_s']:.1f} |")
 
 
 if __name__ == "__main__":

@@ -201,11 +201,14 @@ def fly(
     Returns (body, controller state, last RPMs [4]).
     """
     to, step, back = _physics(cfg, params)
+    # The closed form's substeps unrolled: one straight-line program XLA fuses whole (no loop per policy step);
+    # mjx.step's stay a loop, as before.
+    unroll = cfg.substeps if cfg.physics == "rigid" else 1
     kin = kinematics(body)
     v_target = C.vel_target(action, P.speed_limit(params.max_speed_kmh))
     if cfg.controller == "parity":
         rpm, ctrl = C.dsl_pid(ctrl, kin.R, kin.vel, v_target, params.mass, cfg.dt_ctrl)
-        state, _ = jax.lax.scan(lambda x, _: (step(x, rpm), None), to(body), None, length=cfg.substeps)
+        state, _ = jax.lax.scan(lambda x, _: (step(x, rpm), None), to(body), None, length=cfg.substeps, unroll=unroll)
         return back(state), ctrl, rpm
 
     thrust_pwm, R_d, ctrl = C.position_stage(ctrl, kin.R, kin.vel, v_target, kin.rpy[2], params.mass, cfg.dt_ctrl)
@@ -217,5 +220,6 @@ def fly(
         rpm, c = C.attitude_stage(c, thrust_pwm, R_d, R, cfg.dt_phys, gain_scale=scale, desaturate=True)
         return (step(x, rpm), c, rpm), None
 
-    (state, ctrl, rpm), _ = jax.lax.scan(sub_cascade, (to(body), ctrl, jnp.zeros(4)), None, length=cfg.substeps)
+    (state, ctrl, rpm), _ = jax.lax.scan(sub_cascade, (to(body), ctrl, jnp.zeros(4)), None, length=cfg.substeps,
+                                         unroll=unroll)
     return back(state), ctrl, rpm

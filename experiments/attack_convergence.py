@@ -181,7 +181,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         policies = index(policies, np.arange(n))
         env = evaluate.evaluation_env(cfg.task_config(), policies.history_len)
         print(f"{label} ({d}): {n} policy seed(s)", flush=True)
-        res["runs"][label] = {"run_dir": str(Path(d).resolve()), "policy_seeds": n, "command": res["command"],
+        res["runs"][label] = {"run_dir": str(Path(d).resolve()), "physics": cfg.physics, "policy_seeds": n,
+                              "command": res["command"],
                               "date": res["date"], "devices": res["versions"].get("devices"),
                               "curves": curves(env, policies, alphas, k, args.seed)}
         res["summary"] = summarize(res, args.tolerance)

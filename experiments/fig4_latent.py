@@ -96,7 +96,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                calib_episodes=args.calib_episodes, seed=args.seed)
     res = {"figure": "fig4", "command": " ".join(["python", "experiments/fig4_latent.py", *(argv or sys.argv[1:])]),
            "versions": versions(), "args": vars(args), "task": cfg.task, "method": cfg.method,
-           "controller": cfg.controller, "run_dir": str(args.run), "seed_index": args.seed_index,
+           "controller": cfg.controller, "physics": cfg.physics, "run_dir": str(args.run),
+           "seed_index": args.seed_index,
            "alpha_train": ALPHA_TRAIN, "levels_x_alpha_train": levels, "every": args.every, "adversary": adv_info,
            "trace_s": time.perf_counter() - t1, **data, "wall_s": time.perf_counter() - t0}
     name = f"fig4_latent_{cfg.task}"

@@ -12,6 +12,7 @@ from reforma_jax import methods, tasks
 from reforma_jax.fields import coerce
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rl.ppo import PPOConfig
+from reforma_jax.sim.quadrotor import SIM_VERSION
 
 # α_train (SPEC §6), from experiments/results/figures/alpha_calibration.json (H200, `experiments/calibrate_alpha.py
 # --adv-seeds 3 --adv-iters 60`): no α of the grid {0.01 … 0.4} let the strongest of 3 fresh learned adversaries
@@ -140,14 +141,25 @@ class TrainConfig:
         return -(-self.total_steps // per_chunk)
 
     def to_dict(self) -> dict[str, Any]:
+        """The config as JSON data, with the `sim_version` of the simulator it runs on (sim/quadrotor.py)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["ppo"] = {n: getattr(self.ppo, n) for n in PPO_FIELDS}
         d["task_overrides"] = dict(self.task_overrides)
+        d["sim_version"] = SIM_VERSION
         return json.loads(json.dumps(d))  # tuples → lists: what a JSON round-trip gives
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """`to_dict`'s inverse. A dict without `sim_version` is version 1's (written before the field), whose runs
+        all flew mjx.step: its missing `physics` is "mjx". A version newer than this simulator's is a ValueError."""
         d = dict(d)
+        version = sim_version_of(d)
+        d.pop("sim_version", None)
+        if version > SIM_VERSION:
+            raise ValueError(f"sim_version {version} is newer than this reforma_jax's simulator (version "
+                             f"{SIM_VERSION}): update reforma_jax to read it")
+        if version < 2:
+            d.setdefault("physics", "mjx")
         ppo = {k: tuple(v) if isinstance(v, list) else v for k, v in d.pop("ppo", {}).items()}
         d["task_overrides"] = tuple(sorted(_tuplify(d.get("task_overrides", {})).items()))
         if "encoder_hidden" in d:
@@ -156,6 +168,15 @@ class TrainConfig:
 
 
 _TOP_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+
+
+def sim_version_of(d: dict[str, Any]) -> int:
+    """The simulator version a config dict (`TrainConfig.to_dict`, a run's config.json) was written under: its
+    `sim_version`, 1 where it has none (written before the field)."""
+    v = d.get("sim_version", 1)
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ValueError(f"sim_version must be a whole number >= 1, got {v!r}")
+    return v
 
 
 def _tuplify(d: dict) -> dict:

@@ -39,6 +39,7 @@ from reforma_jax.policy import Policy, act_fn, fingerprint, load_policy
 from reforma_jax.rl import attack, rollout
 from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.runlog import check_writable, write_json
+from reforma_jax.sim.quadrotor import SIM_VERSION
 from reforma_jax.store import Store, default_root
 from reforma_jax.tasks.oracle import episode_oracle
 from reforma_jax.treeutil import index, stack
@@ -122,9 +123,11 @@ def seed_count(policies: Policy) -> int:
 def condition_units(env: tasks.Env, policies: Policy, *, episodes: int, seed: int, fixed: tuple[str, ...],
                     learned: list[tuple[str, float]] | None, budget: AttackBudget) -> dict[str, list[dict[str, Any]]]:
     """{condition: [the result-store key of each policy seed's unit]}: everything that determines a unit (the
-    policy's fingerprint, the evaluation env, the episodes, the condition, and for a learned one α and the budget)."""
+    policy's fingerprint, the evaluation env (its physics included), the simulator's version, the episodes, the
+    condition, and for a learned one α and the budget)."""
     prints = [fingerprint(index(policies, i)) for i in range(seed_count(policies))]
-    base = {"kind": "evaluation", "task": dataclasses.asdict(env.cfg), "episodes": episodes, "eval_seed": seed}
+    base = {"kind": "evaluation", "sim_version": SIM_VERSION, "task": dataclasses.asdict(env.cfg),
+            "episodes": episodes, "eval_seed": seed}
     out = {name: [{**base, "policy": fp, "condition": name} for fp in prints] for name in fixed}
     for name, alpha in learned or ():  # not the name: two conditions at one α (Fig. 3's and a table's) are one unit
         out[name] = [{**base, "policy": fp, "condition": "learned", "alpha": alpha_key(alpha),
@@ -272,15 +275,19 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
     loaded = [(Path(d), *load_run(d)) for d in run_dirs]
     task_names = {task or c.task for _, c, _ in loaded}
     controllers = {c.controller for _, c, _ in loaded}
-    if len(task_names) > 1 or len(controllers) > 1:
-        raise ValueError(f"runs of different tasks/controllers cannot share a table: tasks {sorted(task_names)}, "
-                         f"controllers {sorted(controllers)} (pass --task to evaluate all on one task)")
+    physics = {c.physics for _, c, _ in loaded}
+    if len(task_names) > 1 or len(controllers) > 1 or len(physics) > 1:
+        raise ValueError(f"runs of different tasks/controllers/physics cannot share a table: tasks "
+                         f"{sorted(task_names)}, controllers {sorted(controllers)}, physics {sorted(physics)} (pass "
+                         "--task to evaluate all on one task)")
     conds = learned_conditions(alpha_train, literal) if learned else []
     learned_main = [n for n, _ in conds[:len(LEARNED_MULTIPLES)]]
-    out: dict[str, Any] = {"task": task_names.pop(), "controller": controllers.pop(), "episodes": episodes,
+    out: dict[str, Any] = {"task": task_names.pop(), "controller": controllers.pop(), "physics": physics.pop(),
+                           "sim_version": SIM_VERSION, "episodes": episodes,
                            "eval_seed": seed, "alpha_train": alpha_train, "learned_alphas": dict(conds),
                            "attack_budget": budget.as_dict(), "runs": []}
-    task_cfg0 = loaded[0][1].task_config() if task is None else tasks.task_config(task, controller=out["controller"])
+    task_cfg0 = (loaded[0][1].task_config() if task is None
+                 else tasks.task_config(task, controller=out["controller"], physics=out["physics"]))
     r_star = oracle_mean(task_cfg0, episodes, seed) if task_cfg0.reward == "distance" else None
     out["oracle_return_mean"] = r_star
     rank = {n: i for i, n in enumerate([*FIXED, *(n for n, _ in conds)])}  # the table's order
@@ -288,7 +295,8 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
     order = [conds[i] for i in (1, 0, 2) if i < len(conds)] + conds[3:]
     for run_dir, cfg, policies in loaded:
         t0 = time.perf_counter()
-        task_cfg = cfg.task_config() if task is None else tasks.task_config(task, controller=cfg.controller)
+        task_cfg = (cfg.task_config() if task is None
+                    else tasks.task_config(task, controller=cfg.controller, physics=cfg.physics))
         log(f"{run_dir}: {cfg.method}, {seed_count(policies)} seed(s)")
         per = evaluate_policies(task_cfg, policies, episodes=episodes, seed=seed, learned=order, budget=budget,
                                 log=log, store=store)
@@ -340,7 +348,8 @@ def plot_bars(res: dict[str, Any], path: str | Path) -> None:
     ax.set_xticks(np.arange(len(conds)) + 0.4 - width / 2, conds, rotation=45, ha="right")
     ax.set_ylabel("normalized return")
     ax.set_ylim(0, 1)
-    ax.set_title(f"{res['task']} ({res['controller']}): {res['episodes']} episodes per seed, common random numbers")
+    how = ", ".join(x for x in (res["controller"], res.get("physics")) if x)
+    ax.set_title(f"{res['task']} ({how}): {res['episodes']} episodes per seed, common random numbers")
     ax.legend(fontsize=8)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()

@@ -53,6 +53,7 @@ def load_phase2(run_dir: str | Path) -> tuple[TrainConfig, Any]:
     rd, cfg = rundir.open_run(run_dir)
     if not cfg.has_adaptation:
         raise checkpoint.CheckpointError(f"{run_dir} is a {cfg.method} run, not REFORMA (no ρ, no μ)")
+    rd.require_current_sim()  # its checkpoints hold this simulator's env state
     k = train.seed_keys_for(cfg)
     # the (memoized) programs are built outside eval_shape, so their envs hold concrete constants
     phase1, phase2 = train.make_train(cfg), train.make_adapt(cfg)
@@ -285,7 +286,9 @@ def title(res: dict[str, Any]) -> str:
     adv = res["adversary"]
     who = (f"fresh adversary trained at α_train = {adv['alpha']:g}" if adv["kind"] == "fresh"
            else "the run's strongest herd adversary")
-    run = f"{res['task']} / {res['method']}" + (f" ({res['controller']})" if res.get("controller") != "parity" else "")
+    how = [x for x, default in ((res.get("controller"), "parity"), (res.get("physics"), "rigid"))
+           if x not in (None, default)]
+    run = f"{res['task']} / {res['method']}" + (f" ({', '.join(how)})" if how else "")
     return f"{run}: ẑ_t under an α staircase ({who})" + ("; dashed: z_t = μ(e_t, …)" if res.get("has_z") else "")
 
 

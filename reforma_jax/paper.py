@@ -340,9 +340,10 @@ def budget_text(b: dict[str, Any]) -> str:
 
 def table4_header(res: dict[str, Any]) -> str:
     s, b = res["settings"], res["settings"]["attack_budget"]
+    how = s["controller"] + (f", {s['physics']} physics" if s.get("physics") else "")  # older results: no physics
     return (f"# Table IV: ROLAH herd size and worst-k (hover)\n\n`{_command(res)}`; evaluated on {_devices(res)}; "
             f"{s['seeds']} seeds per configuration, {s['steps']:,} env steps per seed ({s['preset']} preset, "
-            f"{s['controller']}); {s['episodes']} evaluation episodes (the same for every configuration); learned "
+            f"{how}); {s['episodes']} evaluation episodes (the same for every configuration); learned "
             f"adversary at α_train = {s['alpha_train']}: {budget_text(b)}. Cells: mean ± std across seeds; (paper) = "
             "the paper's Table IV, its learned column at its α_train = 0.01.\n\n")
 

@@ -422,12 +422,12 @@ def load_for_render(run_dir: str | Path, policy_seed: int = 0) -> tuple[TrainCon
 
 
 def flight_task(cfg: TrainConfig, task: str | None = None) -> tasks.TaskConfig:
-    """The run's own task config (its overrides included), or another task flown at the run's controller and
-    rates (a policy acts at the rate it was trained at)."""
+    """The run's own task config (its overrides included), or another task flown at the run's controller, physics
+    and rates (a policy acts at the rate it was trained at)."""
     if task is None or task == cfg.task:
         return cfg.task_config()
     sim = {k: v for k, v in cfg.task_overrides if k in ("ctrl_hz", "physics_hz")}
-    return tasks.task_config(task, controller=cfg.controller, **sim)
+    return tasks.task_config(task, controller=cfg.controller, physics=cfg.physics, **sim)
 
 
 def render_run(run_dir: str | Path, out: str | Path, *, task: str | None = None, disturbance: str = "none",

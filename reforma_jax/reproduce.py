@@ -42,6 +42,7 @@ from reforma_jax.rl import attack
 from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rundir import RunDir
+from reforma_jax.sim.quadrotor import PHYSICS, SIM_VERSION
 from reforma_jax.store import Store, digest, now
 
 TASKS = ("hover", "gate")
@@ -163,6 +164,7 @@ class Context:
     backend: str  # whose RATES the estimates use (a DEVICE_NAMES key): this machine's, or --estimate-for
     deadline: float | None = None  # perf_counter() past which no unit starts and training stops at a chunk
     ahead: bool = True  # compile the next unit's programs while one runs (`Unit.prepare`; --ahead)
+    physics: str = "rigid"  # what steps the drone in every run (SPEC §12; --physics): "rigid" or "mjx"
     finished_units: int = 0  # units this command finished (`execute`): with the store's puts, whether it moved on
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     counted: set = dataclasses.field(default_factory=set)  # program shapes and (run, condition) units estimated
@@ -178,8 +180,10 @@ class Context:
 
 
 # --- training runs -------------------------------------------------------------------------------------------------
-def train_config(p: Preset, task: str, method: str, controller: str, **extra: Any) -> TrainConfig:
-    over = {"task": task, "method": method, "controller": controller, "seeds": extra.pop("seeds", p.seeds),
+def train_config(p: Preset, task: str, method: str, controller: str, physics: str = "rigid",
+                 **extra: Any) -> TrainConfig:
+    over = {"task": task, "method": method, "controller": controller, "physics": physics,
+            "seeds": extra.pop("seeds", p.seeds),
             "total_steps": p.steps, **dict(p.train_overrides), **extra}
     if methods.get(method).adaptation is not None:
         over["adapt_steps"] = p.adapt_steps
@@ -194,8 +198,9 @@ def run_label(cfg: TrainConfig) -> str:
 
 
 def run_dir(ctx: Context, cfg: TrainConfig) -> Path:
-    """A run's directory: its label and the digest of its whole config. A changed setting is another run, and one
-    config is one run wherever the plan needs it (Table IV's m = 10, k = 3 row is Table II's ROLAH run)."""
+    """A run's directory: its label and the digest of its whole config (its physics and simulator version
+    included). A changed setting is another run, and one config is one run wherever the plan needs it (Table IV's
+    m = 10, k = 3 row is Table II's ROLAH run)."""
     return ctx.out / "runs" / f"{run_label(cfg)}-{digest(cfg.to_dict())[:10]}"
 
 
@@ -256,7 +261,7 @@ def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train", twin: Path 
 
 
 def run_of(ctx: Context, controller: str, task: str, method: str) -> tuple[TrainConfig, Path]:
-    cfg = train_config(ctx.preset, task, method, controller)
+    cfg = train_config(ctx.preset, task, method, controller, physics=ctx.physics)
     return cfg, run_dir(ctx, cfg)
 
 
@@ -282,7 +287,7 @@ def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, floa
     on the same run `d` (Fig. 3's α that are Table II's) is one unit of the store: counted once."""
     r = _rates(ctx)
     b = ctx.preset.budget
-    shape = (cfg.task, cfg.controller, cfg.spec.adaptation, cfg.seeds)
+    shape = (cfg.task, cfg.controller, cfg.physics, cfg.spec.adaptation, cfg.seeds)
     programs = {(shape, b.at(a).iterations) for _, a in learned}
     new_programs = len(programs - ctx.counted)
     ctx.counted.update(programs)
@@ -388,8 +393,8 @@ def fig3_conditions(p: Preset) -> tuple[tuple[str, ...], list[tuple[str, float]]
 
 
 def table4_config(ctx: Context, m: int, k: str) -> TrainConfig:
-    return train_config(ctx.preset, "hover", "rolah", ctx.controllers[0], herd_size=m, worst_k=k,
-                        seeds=ctx.preset.table4_seeds)
+    return train_config(ctx.preset, "hover", "rolah", ctx.controllers[0], physics=ctx.physics, herd_size=m,
+                        worst_k=k, seeds=ctx.preset.table4_seeds)
 
 
 # --- the plan ------------------------------------------------------------------------------------------------------
@@ -444,7 +449,8 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
 # --- artifacts -----------------------------------------------------------------------------------------------------
 def _provenance(ctx: Context, what: str, **extra: Any) -> dict[str, Any]:
     return {"artifact": what, "command": " ".join(["python -m reforma_jax.reproduce", *sys.argv[1:]]),
-            "preset": dataclasses.asdict(ctx.preset), "versions": runlog.versions(),
+            "preset": dataclasses.asdict(ctx.preset), "controllers": list(ctx.controllers), "physics": ctx.physics,
+            "sim_version": SIM_VERSION, "versions": runlog.versions(),
             "date": time.strftime("%Y-%m-%d"), **extra}
 
 
@@ -454,8 +460,9 @@ def write_suite_table(ctx: Context, controller: str, task: str) -> dict[str, Any
     res = evaluate.evaluate_runs(dirs, episodes=ctx.preset.episodes, seed=ctx.preset.eval_seed,
                                  budget=ctx.preset.budget, log=lambda *_: None, store=ctx.store)
     cfg = runs[(controller, task, ctx.methods[0])][0]
-    header = (f"{cfg.seeds} seeds per method (vmapped), {cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,}"
-              f" env steps per seed ({ctx.preset.train_preset} preset; REFORMA / REFORMA-n: + "
+    header = (f"{cfg.physics} physics (simulator version {SIM_VERSION}); {cfg.seeds} seeds per method (vmapped), "
+              f"{cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,} env steps per seed "
+              f"({ctx.preset.train_preset} preset; REFORMA / REFORMA-n: + "
               f"{ctx.preset.adapt_steps:,} in phase 2); {res['episodes']} evaluation episodes (common random "
               f"numbers); learned adversary: {paper.budget_text(ctx.preset.budget.as_dict())}; "
               f"α_train = {ALPHA_TRAIN}. Rows marked (paper) are the paper's; its learned rows and category are at "
@@ -479,7 +486,7 @@ def write_table4(ctx: Context) -> dict[str, Any]:
                         "run_dir": str(d), "conditions": summ["conditions"],
                         "per_adversary": {n: v for n, v in per.items() if n.endswith(":per_adversary")},
                         "training": RunDir(d).read_summary()})
-    res = {"table": "table4", "settings": {"task": "hover", "controller": ctx.controllers[0],
+    res = {"table": "table4", "settings": {"task": "hover", "controller": ctx.controllers[0], "physics": ctx.physics,
                                            "preset": p.train_preset, "seeds": p.table4_seeds, "steps": p.steps,
                                            "episodes": p.episodes, "eval_seed": p.eval_seed,
                                            "alpha_train": ALPHA_TRAIN,
@@ -526,7 +533,8 @@ def _fig4_key(ctx: Context, d: Path) -> dict[str, Any]:
     from reforma_jax.policy import fingerprint, load_policy
 
     p = ctx.preset
-    return {"kind": "fig4", "policy": fingerprint(load_policy(RunDir(d).policy(0))[0]), "levels": p.fig4_levels,
+    return {"kind": "fig4", "sim_version": SIM_VERSION, "physics": RunDir(d).read_config().physics,
+            "policy": fingerprint(load_policy(RunDir(d).policy(0))[0]), "levels": p.fig4_levels,
             "every": p.fig4_every, "episodes": p.fig4_episodes,
             "budget": p.budget.at(ALPHA_TRAIN).as_dict(),  # its α's only: another α's budget changes nothing here
             "seed": p.eval_seed}
@@ -563,14 +571,15 @@ def write_fig4(ctx: Context, d: Path) -> dict[str, Any]:
     data = _fig4_data(ctx, d, compute=True)
     cfg = RunDir(d).read_config()
     res = {"figure": "fig4", "task": cfg.task, "method": cfg.method, "controller": cfg.controller,
-           "run_dir": str(d), "seed_index": 0, "alpha_train": ALPHA_TRAIN,
+           "physics": cfg.physics, "run_dir": str(d), "seed_index": 0, "alpha_train": ALPHA_TRAIN,
            "levels_x_alpha_train": list(ctx.preset.fig4_levels), "every": ctx.preset.fig4_every, **data,
            "provenance": _provenance(ctx, "fig4_latent_gate")}
     out = ctx.out / "figures"
     out.mkdir(parents=True, exist_ok=True)
     runlog.write_json(out / "fig4_latent_gate.json", res)
-    latent.plot(res, out / "fig4_latent_gate.png", title=f"Fig. 4: ẑ on {cfg.task} ({cfg.method}, {cfg.controller}),"
-                                                          f" α stepping up every {ctx.preset.fig4_every} steps")
+    latent.plot(res, out / "fig4_latent_gate.png",
+                title=f"Fig. 4: ẑ on {cfg.task} ({cfg.method}, {cfg.controller}, {cfg.physics}), α stepping up "
+                      f"every {ctx.preset.fig4_every} steps")
     return res
 
 
@@ -578,7 +587,8 @@ def write_report(ctx: Context) -> None:
     """report.md: every table and figure written so far, the paper's values beside ours, each stage's time."""
     lines = ["# REFORMA reproduced", "",
              f"`python -m reforma_jax.reproduce {' '.join(sys.argv[1:])}` — preset {ctx.preset.name}, controllers "
-             f"{', '.join(ctx.controllers)}, tasks {', '.join(ctx.tasks)}; {time.strftime('%Y-%m-%d')}; "
+             f"{', '.join(ctx.controllers)}, physics {ctx.physics} (simulator version {SIM_VERSION}), tasks "
+             f"{', '.join(ctx.tasks)}; {time.strftime('%Y-%m-%d')}; "
              f"{', '.join(runlog.versions()['devices'])}.", ""]
     for f in sorted((ctx.out / "tables").glob("table[23]_*.md")):
         lines += [f.read_text(), f"![{f.stem}](tables/{f.stem}.png)", ""]
@@ -725,7 +735,7 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
 
 def dry_run(ctx: Context, units: list[Unit]) -> str:
     times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
-    lines = [f"plan: preset {ctx.preset.name}, controllers {', '.join(ctx.controllers)}, tasks "
+    lines = [f"plan: preset {ctx.preset.name}, controllers {', '.join(ctx.controllers)}, physics {ctx.physics}, tasks "
              f"{', '.join(ctx.tasks)}, out {ctx.out} (estimated device seconds on {DEVICE_NAMES[ctx.backend]}"
              f"{', each unit compiled while the one before runs' if ctx.ahead else ''}; 'measured' where "
              "DIR/timings.json has the unit)", "", "| stage | units | to do | estimated s | of which measured |",
@@ -766,6 +776,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, metavar="DIR", help="the result store and every artifact")
     ap.add_argument("--preset", default="auto", help=f"auto (gpu on a GPU, tiny on a CPU), {', '.join(PRESETS)}")
     ap.add_argument("--controllers", default="parity,cascade", help="parity, cascade or both (comma-separated)")
+    ap.add_argument("--physics", default="rigid", choices=PHYSICS,
+                    help="what steps the drone in every run: rigid (default), the free body in closed form; mjx, "
+                         "mjx.step, the reference")
     ap.add_argument("--tasks", default=None, help="hover, gate or both (default: both, or the task --only names)")
     ap.add_argument("--seeds", type=int, default=None, help="training seeds per method (default: the preset's)")
     ap.add_argument("--methods", default=None,
@@ -832,7 +845,7 @@ def main(argv: list[str] | None = None) -> int:
 
         enable()
     ctx = Context(out=out, preset=preset, controllers=controllers, tasks=only_tasks or TASKS,
-                  store=Store(out / "store"), methods=chosen, backend=device,
+                  store=Store(out / "store"), methods=chosen, backend=device, physics=args.physics,
                   deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit,
                   ahead=ahead_on(device))
     units = plan(ctx, stages)

@@ -1,6 +1,6 @@
 """The one owner of a run directory: every file a training run writes, and every reader of one, goes through here.
 
-    RUN/config.json               the resolved TrainConfig
+    RUN/config.json               the resolved TrainConfig, with the simulator version it was trained under
     RUN/versions.json             packages and devices
     RUN/summary.json              the final summary (returns per seed, steps, times)
     RUN/metrics.jsonl             phase 1: one row per PPO iteration
@@ -21,12 +21,16 @@ from pathlib import Path
 from typing import Any
 
 from reforma_jax.checkpoint import CheckpointError
-from reforma_jax.config import TrainConfig
+from reforma_jax.config import TrainConfig, sim_version_of
+from reforma_jax.sim.quadrotor import SIM_VERSION
 
 CONFIG, VERSIONS, SUMMARY, LATENT, COMMAND = "config.json", "versions.json", "summary.json", "latent.json", \
     "train_command.txt"
 POLICY_SUFFIX = ".msgpack"
 _POLICY = re.compile(r"policy_seed(\d+)\.msgpack")
+# What the env state of an older simulator version held (sim/quadrotor.py SIM_VERSION): why its checkpoints cannot be
+# restored into this one's
+_SIM_STATE = {1: "its env state held an mjx.Data"}
 
 
 class NotARunDirectory(CheckpointError):
@@ -107,6 +111,27 @@ class RunDir:
             return TrainConfig.from_dict(json.loads(self.config.read_text()))
         except (ValueError, TypeError, KeyError) as e:  # json.JSONDecodeError is a ValueError
             raise CheckpointError(f"{self.config} is not a valid run config: {e}") from None
+
+    def sim_version(self) -> int:
+        """The simulator version the run was trained under (its config.json's `sim_version`; 1 where it has none);
+        NotARunDirectory if there is no config, CheckpointError if it does not parse."""
+        if not self.config.is_file():
+            self.read_config()  # the NotARunDirectory
+        try:
+            return sim_version_of(json.loads(self.config.read_text()))
+        except (ValueError, TypeError, AttributeError) as e:
+            raise CheckpointError(f"{self.config} is not a valid run config: {e}") from None
+
+    def require_current_sim(self) -> None:
+        """CheckpointError unless the run was trained under this simulator version: a run of another one holds
+        checkpoints of another env state, which cannot be continued (its exported policies can still be evaluated)."""
+        version = self.sim_version()
+        if version != SIM_VERSION:
+            why = f" ({_SIM_STATE[version]})" if version in _SIM_STATE else ""
+            todo = ("train it again, or evaluate its exported policies" if version < SIM_VERSION
+                    else "continue it with the reforma_jax it was trained with")
+            raise CheckpointError(f"{self.path} was trained under simulator version {version}{why}; this reforma_jax "
+                                  f"steps version {SIM_VERSION} and cannot continue it: {todo}")
 
     def require_policies(self) -> list[Path]:
         """The exported policies; CheckpointError if there are none yet."""

@@ -39,6 +39,7 @@ from reforma_jax.config import PRESETS, TrainConfig, auto_preset, build_config, 
 from reforma_jax.rl import herd, networks, ppo, rma, rollout
 from reforma_jax.runlog import versions
 from reforma_jax.sim.params import PRIV_DIM
+from reforma_jax.sim.quadrotor import PHYSICS, SIM_VERSION
 from reforma_jax.tasks import history
 from reforma_jax.treeutil import index, stack
 
@@ -321,7 +322,7 @@ def _callbacks(cfg: TrainConfig, name: str, evaluate: Any, opts: dict[str, Any])
     """A phase's callbacks, in the order they run after each chunk."""
     label = {"phase1": "phase 1 env steps/seed" if cfg.has_adaptation else "env steps/seed",
              "phase2": "phase 2 env steps/seed"}[name]
-    title = f"{cfg.task} / {cfg.method} / {cfg.controller}, {cfg.seeds} seed(s)" + (
+    title = f"{cfg.task} / {cfg.method} / {cfg.controller} ({cfg.physics}), {cfg.seeds} seed(s)" + (
         ", phase 2 (ρ; policy acts with ẑ)" if name == "phase2" else "")
     # Several processes: all of them evaluate and checkpoint (collectives), only process 0 writes the run's files
     primary = shd.is_primary()
@@ -405,7 +406,9 @@ PHASE2_KEYS = ("method", "adapt_steps", "adapt_lr")
 
 def _phase1_source(cfg: TrainConfig, run_dir: str | Path) -> tuple[rundir.RunDir, TrainConfig]:
     """The run whose finished phase 1 `cfg` starts phase 2 from; a clear error unless it is that run's twin."""
-    src, src_cfg = rundir.open_run(run_dir)
+    src = rundir.RunDir(run_dir)
+    src.require_current_sim()  # its phase-1 checkpoint holds this simulator's env state, or it cannot be restored
+    src_cfg = src.read_config()
     if methods.phase1_twin(cfg.method) != src_cfg.method:
         raise ValueError(f"phase1_from: a {cfg.method} run cannot share the phase 1 of a {src_cfg.method} run "
                          f"({src.path}); its phase-1 twin is {methods.phase1_twin(cfg.method)}")
@@ -437,6 +440,8 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     the pair shares phase 1), and the summary's phase 1 is that run's, with `shared_from`."""
     rd = rundir.RunDir(run_dir)
     primary = shd.is_primary()
+    if resume and rd.config.is_file():  # before config.json is rewritten: a run of another simulator stays as it was
+        rd.require_current_sim()
     mesh = shd.make_mesh(cfg, devices)  # validates the count and the divisibility rules before anything is written
     t_start = time.perf_counter()
     seed_keys = seed_keys_for(cfg)
@@ -463,7 +468,8 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     carry = shd.place(mesh, trainer.init_seeds(seed_keys))
     in_phase2 = cfg.has_adaptation and checkpoint.latest_step(p2.checkpoints) is not None
     summary: dict[str, Any] = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller,
-                               "seeds": cfg.seeds, "eval_episodes": cfg.eval_episodes, "mesh": shd.describe(mesh)}
+                               "physics": cfg.physics, "sim_version": SIM_VERSION, "seeds": cfg.seeds,
+                               "eval_episodes": cfg.eval_episodes, "mesh": shd.describe(mesh)}
     if resume or phase1_from is not None:  # onto the template's shardings: a checkpoint of any device count resumes
         carry = shd.place(mesh, _restore(p1_src.checkpoints, carry, src_cfg))
     if phase1_from is not None and not in_phase2:
@@ -494,7 +500,8 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     if deployed and jax.process_count() > 1:
         policies = shd.to_host(policies)  # a collective: before process 0 writes alone
     if deployed and primary:
-        meta = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller, "config": cfg.to_dict()}
+        meta = {"task": cfg.task, "method": cfg.method, "controller": cfg.controller, "physics": cfg.physics,
+                "config": cfg.to_dict()}
         for i in range(cfg.seeds):
             pol.export_policy(rd.policy(i), index(policies, i), {**meta, "seed_index": i})
     per_seed = np.asarray(final["return_per_seed"])
@@ -536,6 +543,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--adapt-steps", type=float, default=None, help="REFORMA phase 2 (ρ) env steps per seed")
     p.add_argument("--num-envs", type=int, default=None, help="envs per seed")
     p.add_argument("--controller", default=None, help="parity (default, the paper's environment) or cascade")
+    p.add_argument("--physics", default=None, choices=PHYSICS,
+                   help="rigid (default): the drone's free body in closed form; mjx: mjx.step, the reference")
     p.add_argument("--preset", default="auto", help=f"auto (by backend), {', '.join(PRESETS)}")
     p.add_argument("--out", default=None, help="run directory (default runs/<task>-<method>-<time>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run saved in RUN_DIR")
@@ -585,8 +594,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.distributed:  # what is not given is detected (SLURM, Open MPI, ...; $JAX_COORDINATOR_ADDRESS)
         jax.distributed.initialize(**{k: v for k, v in launch.items() if v is not None})
     given = {"method": args.method, "seeds": args.seeds, "seed": args.seed, "num_envs": args.num_envs,
-             "controller": args.controller, "herd_size": args.herd_size, "worst_k": args.worst_k,
-             "alpha": args.alpha}
+             "controller": args.controller, "physics": args.physics, "herd_size": args.herd_size,
+             "worst_k": args.worst_k, "alpha": args.alpha}
     overrides: dict[str, Any] = {k: v for k, v in given.items() if v is not None}
     for flag, key, val in (("--steps", "total_steps", args.steps), ("--adapt-steps", "adapt_steps", args.adapt_steps)):
         if val is not None:
@@ -603,8 +612,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.resume:
             run_dir = Path(args.resume)
             try:
+                rundir.RunDir(run_dir).require_current_sim()
                 saved = rundir.RunDir(run_dir).read_config().to_dict()
-            except rundir.NotARunDirectory as e:
+            except checkpoint.CheckpointError as e:  # not a run directory, a damaged config, another simulator
                 parser.error(f"--resume: {e}")
             extra = set(overrides) - {"task", "total_steps", "adapt_steps"}
             if extra or saved["task"] != args.task:
@@ -628,7 +638,8 @@ def main(argv: list[str] | None = None) -> int:
         xla_cache.enable()
     procs = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
     say = functools.partial(print, flush=True) if shd.is_primary() else lambda *a, **k: None
-    say(f"reforma_jax: {cfg.task} / {cfg.method} / {cfg.controller}: {cfg.seeds} seed(s) x {cfg.num_envs} envs, "
+    say(f"reforma_jax: {cfg.task} / {cfg.method} / {cfg.controller} / {cfg.physics}: {cfg.seeds} seed(s) x "
+          f"{cfg.num_envs} envs, "
           f"{cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,} env steps/seed"
           + (f" + {cfg.adapt_iters * cfg.steps_per_iter:,} in phase 2 (ρ)" if cfg.has_adaptation else "") + " on "
           f"{mesh.devices.size} x {mesh.devices.flat[0].device_kind}{procs} (seed shards x env shards "

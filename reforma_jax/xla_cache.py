@@ -21,6 +21,7 @@ import jax
 import numpy as np
 
 from reforma_jax import runlog
+from reforma_jax.sim.quadrotor import SIM_VERSION
 
 
 def default_dir() -> Path:
@@ -46,10 +47,10 @@ def enable(path: str | Path | None = None, min_compile_s: float = 1.0) -> Path:
 # With the XLA cache warm, a process still traces and lowers each program before the cache can answer: for the
 # training chunk that is most of a warm start (BENCHMARKS "PPO training speed"). `compile_program` keeps the traced
 # program too (jax.export's serialized StableHLO, in <cache dir>/exported/), keyed by everything that traced it: the
-# caller's key (the run's config), the source of the loaded modules that are not installed libraries (this package,
-# a user's methods) and the MJCF, the versions, the backend and device kind, the argument shapes and tree, and jax's
-# config. A program is always run through its exported form, found or just made, so a run computes the same numbers
-# whether the file was there or not.
+# caller's key (the run's config), the simulator's version (sim/quadrotor.py SIM_VERSION), the source of the loaded
+# modules that are not installed libraries (this package, a user's methods) and the MJCF, the versions, the backend
+# and device kind, the argument shapes and tree, and jax's config. A program is always run through its exported
+# form, found or just made, so a run computes the same numbers whether the file was there or not.
 _CODE_DIGEST: dict[frozenset[str], str] = {}
 
 
@@ -160,7 +161,7 @@ def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, 
     in_tree = jax.tree.structure(args)
     avals = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
     tree = re.sub(r" at 0x[0-9a-f]+", "", str(in_tree))  # static fields' functions: their code is in the digest
-    ident = json.dumps([name, key, _code_digest(), runlog.versions(), jax.default_backend(), tree,
+    ident = json.dumps([name, key, SIM_VERSION, _code_digest(), runlog.versions(), jax.default_backend(), tree,
                         [(a.shape, str(a.dtype)) for a in avals], _traced_config()], default=repr)
     path = folder / f"{name}-{hashlib.sha256(ident.encode()).hexdigest()[:24]}.jaxexport"
     exp, recipe = None, None

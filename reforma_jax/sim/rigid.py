@@ -13,10 +13,12 @@ from __future__ import annotations
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from reforma_jax.sim import params as P
 
-GRAVITY = jnp.array([0.0, 0.0, -P.GRAVITY], jnp.float32)  # the MJCF's <option gravity>
+# NumPy, not jnp: importing the package must not start JAX's backend (`jax.distributed.initialize()` comes first).
+GRAVITY = np.array([0.0, 0.0, -P.GRAVITY], np.float32)  # the MJCF's <option gravity>
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
 

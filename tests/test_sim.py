@@ -101,7 +101,8 @@ def test_jit_equals_nojit(physics):
 
     def one(c):
         rpm, c = C.dsl_pid(c, R, jnp.array([0.1, -0.1, 0.05]), C.vel_target(a, 0.25), p.mass, 1 / 48)
-        return rpm, c, Q.rotor_wrench(rpm, p.arm), Q.fly(Q.SimConfig(physics=physics), body, c0, p, a)
+        # one physics step per policy step (ctrl_hz = physics_hz): op by op, mjx.step is hundreds of dispatches
+        return rpm, c, Q.rotor_wrench(rpm, p.arm), Q.fly(Q.SimConfig(physics=physics, ctrl_hz=240), body, c0, p, a)
 
     out_j = jax.jit(one)(c0)
     with jax.disable_jit():

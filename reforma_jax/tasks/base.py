@@ -136,7 +136,7 @@ class Env:
         self.reward_fn = REWARDS[cfg.reward]
         # Each program of a run (training chunk, evaluation, attack, scoring) steps the env, often under vmaps and
         # scans that batch their bodies more than once. As jitted functions, reset and step are traced once per env
-        # and argument shapes, and their batched forms are cached: the MJX step is not traced again at every use.
+        # and argument shapes, and their batched forms are cached: the physics is not traced again at every use.
         self._reset = jax.jit(self._reset_impl)
         self._step = jax.jit(self._step_impl, static_argnames="auto_reset")
 

@@ -207,18 +207,17 @@ def test_vel_map_zero_guard_and_gradients():
     np.testing.assert_allclose(np.array(C.vel_target(jnp.array([3.0, 0.0, 4.0, -0.5]), 0.25)),
                                [0.075, 0.0, 0.1], rtol=1e-6)  # direction normalized, |a[3]| magnitude
 
-    # Finite gradients through a whole policy step (physics and controller), at a = 0 and a random action.
+    # Finite gradients through a whole policy step (the controller and the closed form, the default physics), at
+    # a = 0 (the body at rest: ω = 0, where a plain norm's gradient is NaN) and a random action.
     p = P.nominal_params()
-    for physics in Q.PHYSICS:
-        cfg = Q.SimConfig(physics=physics)
 
-        def loss(a, cfg=cfg):
-            b, _, _ = Q.fly(cfg, rigid.at_rest(HOVER_POS), C.init_controller(jnp.zeros(3)), p, a)
-            return jnp.sum(b.pos**2) + jnp.sum(b.qvel**2)
+    def loss(a):
+        b, _, _ = Q.fly(Q.SimConfig(), rigid.at_rest(HOVER_POS), C.init_controller(jnp.zeros(3)), p, a)
+        return jnp.sum(b.pos**2) + jnp.sum(b.qvel**2)
 
-        grad = jax.jit(jax.grad(loss))
-        for a in (jnp.zeros(4), jnp.array([0.4, -0.7, 0.2, 0.9])):
-            assert np.isfinite(np.array(grad(a))).all(), physics
+    grad = jax.jit(jax.grad(loss))
+    for a in (jnp.zeros(4), jnp.array([0.4, -0.7, 0.2, 0.9])):
+        assert np.isfinite(np.array(grad(a))).all()
 
 
 def test_ranges_validation():

@@ -105,7 +105,7 @@ def bench_physics(n: int, steps: int, physics: str, repeats: int) -> dict:
     @jax.jit
     def run(bodies):
         def one(b, p, r):
-            to, step, back = Q._physics(cfg, p)
+            to, step, back, _ = Q.stepper(cfg, p)
             return back(jax.lax.fori_loop(0, steps * SUBSTEPS, lambda i, x: step(x, r), to(b)))
 
         return jax.vmap(one)(bodies, prm, rpm).pos

@@ -43,7 +43,7 @@ def _open_loop(physics, bodies, prm, rpm, substeps=240):
     cfg = Q.SimConfig(physics=physics)
 
     def one(b, p, r):
-        to, step, back = Q._physics(cfg, p)
+        to, step, back, _ = Q.stepper(cfg, p)
         return back(jax.lax.fori_loop(0, substeps, lambda i, x: step(x, r), to(b)))
 
     return jax.jit(jax.vmap(one))(bodies, prm, rpm)

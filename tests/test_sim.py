@@ -77,7 +77,7 @@ def test_hover_rpm_holds_the_body_at_rest(physics):
     """HOVER_RPM on all four motors holds the nominal drone at rest: gravity and thrust cancel in either physics."""
     cfg = Q.SimConfig(physics=physics)
     rpm = jnp.full(4, P.HOVER_RPM, jnp.float32)
-    to, step, back = Q._physics(cfg, P.nominal_params())
+    to, step, back, _ = Q.stepper(cfg, P.nominal_params())
     b = back(jax.jit(lambda x: jax.lax.fori_loop(0, 240, lambda i, y: step(y, rpm), x))(to(rigid.at_rest(HOVER_POS))))
     assert np.abs(np.array(b.pos) - np.array(HOVER_POS)).max() < 1e-5
     assert np.abs(np.array(b.qvel)).max() < 1e-5
@@ -130,7 +130,7 @@ def test_physics_matches_native_mujoco(physics):
         Rm = Rm.reshape(3, 3)
         d.xfrc_applied[b] = np.concatenate([Rm @ f_b, Rm @ t_b])
         mujoco.mj_step(m, d)
-    to, step, back = Q._physics(Q.SimConfig(physics=physics), p)
+    to, step, back, _ = Q.stepper(Q.SimConfig(physics=physics), p)
     x = to(rigid.at_rest(HOVER_POS))
     step = jax.jit(step)
     for _ in range(10):

@@ -17,7 +17,9 @@ import dataclasses
 import functools
 import importlib.resources
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import flax.struct
 import jax
@@ -183,14 +185,25 @@ def rigid_step(body: BodyState, rpm: jax.Array, params: P.DroneParams, h: float)
     return rigid.substep(body, C.quat_to_rotmat(body.quat), f_b, t_b, params, h)
 
 
-def _physics(cfg: SimConfig, params: P.DroneParams):
-    """(to, step, back) of `cfg.physics`: the physics state a policy step carries through its substeps, made from
-    the body and read back into one (`back` also serves the cascade's attitude loop at every substep)."""
+class Stepper(NamedTuple):
+    """How `cfg.physics` carries a policy step's substeps: `to(body)` makes its state from the body, `step(x, rpm)`
+    advances it one physics step, `back(x)` reads the body again (the cascade's attitude loop reads it at every
+    substep); `unroll` is the substep loop's (the closed form: unrolled, one straight-line program XLA fuses whole;
+    mjx.step: a loop, as before the closed form existed)."""
+
+    to: Callable[[BodyState], Any]
+    step: Callable[[Any, jax.Array], Any]
+    back: Callable[[Any], BodyState]
+    unroll: int
+
+
+def stepper(cfg: SimConfig, params: P.DroneParams) -> Stepper:
+    """The `Stepper` of `cfg.physics` for the drone `params`."""
     if cfg.physics == "mjx":
         mx = with_params(load_mjx_model(cfg.physics_hz), params)
-        return (lambda b: mjx_data(mx, b)), (lambda d, rpm: physics_step(mx, d, rpm, params)), body_of
+        return Stepper(lambda b: mjx_data(mx, b), lambda d, rpm: physics_step(mx, d, rpm, params), body_of, 1)
     ident = lambda b: b  # noqa: E731
-    return ident, (lambda b, rpm: rigid_step(b, rpm, params, cfg.dt_phys)), ident
+    return Stepper(ident, lambda b, rpm: rigid_step(b, rpm, params, cfg.dt_phys), ident, cfg.substeps)
 
 
 def fly(
@@ -200,10 +213,7 @@ def fly(
 
     Returns (body, controller state, last RPMs [4]).
     """
-    to, step, back = _physics(cfg, params)
-    # The closed form's substeps unrolled: one straight-line program XLA fuses whole (no loop per policy step);
-    # mjx.step's stay a loop, as before.
-    unroll = cfg.substeps if cfg.physics == "rigid" else 1
+    to, step, back, unroll = stepper(cfg, params)
     kin = kinematics(body)
     v_target = C.vel_target(action, P.speed_limit(params.max_speed_kmh))
     if cfg.controller == "parity":

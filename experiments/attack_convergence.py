@@ -131,16 +131,23 @@ def plot(res: dict[str, Any], path: Path) -> None:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", nargs="+", required=True, help="finished run directories (any methods and tasks)")
-    ap.add_argument("--preset", default="gpu", choices=tuple(DEFAULTS))
+    ap.add_argument("--preset", default="gpu", choices=tuple(DEFAULTS),
+                    help="the knobs' defaults: gpu (the study's: 2048 envs, 10 points of 20 iterations, 3 adversaries, "
+                         "256 episodes) or tiny (a CPU smoke run)")
     ap.add_argument("--policy-seeds", type=int, default=2, help="how many seeds of each run to attack")
-    ap.add_argument("--alphas", default=f"{ALPHA_TRAIN:g},{1.5 * ALPHA_TRAIN:g}")
+    ap.add_argument("--alphas", default=f"{ALPHA_TRAIN:g},{1.5 * ALPHA_TRAIN:g}",
+                    help="the attack strengths α, comma-separated (default α_train and 1.5 α_train)")
     ap.add_argument("--segments", type=int, default=None, help="curve points (each --every PPO iterations)")
-    ap.add_argument("--every", type=int, default=None)
-    ap.add_argument("--adv-seeds", type=int, default=None)
+    ap.add_argument("--every", type=int, default=None,
+                    help="PPO iterations between curve points (default: the preset's)")
+    ap.add_argument("--adv-seeds", type=int, default=None,
+                    help="fresh adversaries per policy seed and α (default: the preset's)")
     ap.add_argument("--episodes", type=int, default=None, help="fixed episodes of each curve point")
-    ap.add_argument("--tolerance", type=float, default=0.005)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="experiments/results/figures")
+    ap.add_argument("--tolerance", type=float, default=0.005,
+                    help="SPEC §8's rule: the most the last quarter of training may still lower the return")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the adversaries and the fixed episodes")
+    ap.add_argument("--out", default="experiments/results/figures",
+                    help="folder of attack_convergence.json|png (a study stopped there continues)")
     args = ap.parse_args(argv)
     k = dict(DEFAULTS[args.preset])
     for name in ("segments", "every", "adv_seeds", "episodes"):

@@ -46,15 +46,18 @@ def valid_envs(n: int, *, k: int, env_shards: int, unroll: int, minibatches: int
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--devices", default="1,2,4,8", help="device counts to try (those above the local count skip)")
-    ap.add_argument("--mode", default="weak", choices=("weak", "strong", "both"))
-    ap.add_argument("--method", default="ppo")
-    ap.add_argument("--task", default="hover")
-    ap.add_argument("--seeds", type=int, default=1)
-    ap.add_argument("--preset", default="gpu")
+    ap.add_argument("--mode", default="weak", choices=("weak", "strong", "both"),
+                    help="weak: envs per device fixed; strong: the global batch fixed; both (see above)")
+    ap.add_argument("--method", default="ppo", help="the method every run trains")
+    ap.add_argument("--task", default="hover", help="the task every run trains on")
+    ap.add_argument("--seeds", type=int, default=1, help="vmapped seeds per run")
+    ap.add_argument("--preset", default="gpu", help="training preset of every run (gpu, cpu, tiny)")
     ap.add_argument("--envs-per-device", type=int, default=8192, help="weak scaling: envs per device (per seed)")
     ap.add_argument("--num-envs", type=int, default=8192, help="strong scaling: global envs per seed")
     ap.add_argument("--steps", type=float, default=1e8, help="env steps per seed and run (REFORMA: phase 1)")
-    ap.add_argument("--out", default=os.environ.get("OUT", "bench_out") + "/scaling")
+    ap.add_argument("--out", default=os.environ.get("OUT", "bench_out") + "/scaling",
+                    help="folder of the run directories and bench_scaling.json (default: $OUT/scaling or "
+                         "bench_out/scaling)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     args = ap.parse_args()
     out = Path(args.out)

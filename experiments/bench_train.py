@@ -36,13 +36,15 @@ from reforma_jax.train import run, versions
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=float, default=3e7, help="env steps per seed")
-    ap.add_argument("--preset", default="gpu")
-    ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--tasks", default="hover,gate")
-    ap.add_argument("--out", default=os.environ.get("OUT", "bench_out"))
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--preset", default="gpu", help="training preset of every run (gpu, cpu, tiny)")
+    ap.add_argument("--seeds", type=int, default=10, help="vmapped seeds of B and C")
+    ap.add_argument("--tasks", default="hover,gate", help="C runs where this names gate")
+    ap.add_argument("--out", default=os.environ.get("OUT", "bench_out"),
+                    help="folder of the run directories (default: $OUT or bench_out)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config override for every run, e.g. --set lr=1e-3")
     ap.add_argument("--rolah", action="store_true", help="also ROLAH on hover, 1 seed, same budget")
     ap.add_argument("--only-a", action="store_true", help="run A only (the time to 0.88)")
     ap.add_argument("--warm-start", action="store_true", help="A in fresh processes: cold, warm, warm; with and "

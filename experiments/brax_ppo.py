@@ -23,16 +23,17 @@ from reforma_jax.runlog import versions
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--task", default="hover")
-    ap.add_argument("--controller", default="parity")
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="hover", help="the task (hover, gate, hover-takeoff)")
+    ap.add_argument("--controller", default="parity", help="parity (the paper's environment) or cascade")
     ap.add_argument("--steps", type=float, default=4e6, help="env steps")
-    ap.add_argument("--envs", type=int, default=256)
+    ap.add_argument("--envs", type=int, default=256, help="training envs")
     ap.add_argument("--evals", type=int, default=5, help="evaluations, the first before training")
-    ap.add_argument("--eval-envs", type=int, default=256)
-    ap.add_argument("--privileged", default="critic", choices=("none", "critic", "obs"))
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", default=None)
+    ap.add_argument("--eval-envs", type=int, default=256, help="episodes of each evaluation")
+    ap.add_argument("--privileged", default="critic", choices=("none", "critic", "obs"),
+                    help="e_t besides (s_t, ā_{t−1}): none; critic, for the critic only; obs, in the observation")
+    ap.add_argument("--seed", type=int, default=0, help="brax's training seed")
+    ap.add_argument("--json", default=None, help="write the summary to this file")
     args = ap.parse_args()
 
     from brax.training.agents.ppo import networks as ppo_networks

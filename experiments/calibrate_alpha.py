@@ -32,14 +32,15 @@ GRID = (0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.4)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run-dir", default=None, help="a trained PPO hover run (default: train one now)")
-    ap.add_argument("--preset", default="gpu")
-    ap.add_argument("--adv-seeds", type=int, default=4)
-    ap.add_argument("--adv-envs", type=int, default=2048)
+    ap.add_argument("--preset", default="gpu", help="training preset of the PPO run trained without --run-dir")
+    ap.add_argument("--adv-seeds", type=int, default=4, help="fresh adversaries per α (the strongest counts)")
+    ap.add_argument("--adv-envs", type=int, default=2048, help="envs of each adversary's PPO iterations")
     ap.add_argument("--adv-iters", type=int, default=100, help="PPO iterations of 32 steps per adversary")
-    ap.add_argument("--episodes", type=int, default=512)
-    ap.add_argument("--out", default=os.environ.get("OUT", "."))
+    ap.add_argument("--episodes", type=int, default=512, help="evaluation episodes (the same at every α)")
+    ap.add_argument("--out", default=os.environ.get("OUT", "."),
+                    help="folder of alpha_calibration.json|png (default: $OUT or .)")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

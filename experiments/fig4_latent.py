@@ -48,15 +48,20 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--levels", default=",".join(f"{x:g}" for x in LEVELS), help="staircase, multiples of α_train")
     ap.add_argument("--every", type=int, default=None, help="steps per staircase level")
     ap.add_argument("--episode-steps", type=int, default=None, help="steps of the episode (default levels × every)")
-    ap.add_argument("--stair-episodes", type=int, default=None)
-    ap.add_argument("--calib-episodes", type=int, default=None)
-    ap.add_argument("--adversary", default="fresh", choices=("fresh", "herd"))
-    ap.add_argument("--adv-seeds", type=int, default=None)
-    ap.add_argument("--adv-iters", type=int, default=None)
-    ap.add_argument("--adv-envs", type=int, default=None)
+    ap.add_argument("--stair-episodes", type=int, default=None,
+                    help="drones flown through the staircase (default: the preset's)")
+    ap.add_argument("--calib-episodes", type=int, default=None,
+                    help="drones at constant α that fit the read-out (default: the preset's)")
+    ap.add_argument("--adversary", default="fresh", choices=("fresh", "herd"),
+                    help="fresh: the strongest of --adv-seeds trained now; herd: the run's strongest herd adversary")
+    ap.add_argument("--adv-seeds", type=int, default=None, help="fresh adversaries (default: the preset's)")
+    ap.add_argument("--adv-iters", type=int, default=None,
+                    help="PPO iterations per fresh adversary (default: the preset's)")
+    ap.add_argument("--adv-envs", type=int, default=None,
+                    help="envs of each fresh adversary's PPO iterations (default: the preset's)")
     ap.add_argument("--adv-episodes", type=int, default=None, help="episodes that pick the strongest adversary")
     ap.add_argument("--seed", type=int, default=0, help="seed of the adversaries and the evaluation episodes")
-    ap.add_argument("--out", default="experiments/results/figures")
+    ap.add_argument("--out", default="experiments/results/figures", help="folder of fig4_latent_<task>.json|png")
     return ap
 
 

@@ -1,10 +1,12 @@
 """Redraw the committed hover learning curve (deterministic evaluation after every chunk) from bench_train.json.
 
     python experiments/plot_curves.py experiments/results/bench/bench_train.json
+
+Writes hover_ppo_1seed_curve.png beside the JSON and prints its path.
 """
 
+import argparse
 import json
-import sys
 from pathlib import Path
 
 import matplotlib
@@ -34,4 +36,10 @@ def main(path: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bench_json", metavar="BENCH_TRAIN_JSON",
+                    help="a bench_train.json (experiments/bench_train.py); the PNG is written beside it")
+    args = ap.parse_args()
+    if not Path(args.bench_json).is_file():
+        ap.error(f"no such file: {args.bench_json}")
+    main(args.bench_json)

@@ -58,8 +58,8 @@ def peak_bytes() -> int | None:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--task", default="hover")
-    ap.add_argument("--controller", default="parity")
+    ap.add_argument("--task", default="hover", help="the task (hover, gate, hover-takeoff)")
+    ap.add_argument("--controller", default="parity", help="parity (the paper's environment) or cascade")
     ap.add_argument("--run", default=None, help="attack this trained run's policies (default: untrained PPO ones)")
     ap.add_argument("--rho", type=int, default=0, metavar="H",
                     help="untrained REFORMA policies whose ρ reads H history steps (default: memoryless ones)")
@@ -68,11 +68,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                          "(`rl.deploy.carried_act`): the two side by side")
     ap.add_argument("--policies", type=int, default=10, help="policy seeds S")
     ap.add_argument("--adversaries", type=int, default=3, help="fresh adversaries n per policy")
-    ap.add_argument("--envs", type=int, default=2048)
-    ap.add_argument("--unroll", type=int, default=32)
-    ap.add_argument("--minibatches", type=int, default=4)
-    ap.add_argument("--iterations", type=int, default=40)
-    ap.add_argument("--out", default=os.environ.get("OUT", "profile_out"))
+    ap.add_argument("--envs", type=int, default=2048, help="envs of each adversary's PPO iterations")
+    ap.add_argument("--unroll", type=int, default=32, help="steps per env and iteration")
+    ap.add_argument("--minibatches", type=int, default=4, help="PPO minibatches per epoch")
+    ap.add_argument("--iterations", type=int, default=40, help="PPO iterations per adversary")
+    ap.add_argument("--out", default=os.environ.get("OUT", "profile_out"),
+                    help="folder of profile_attack.json (default: $OUT or profile_out)")
     args = ap.parse_args(argv)
     base = attack.AttackBudget(minibatches=args.minibatches).ppo
     if args.run:  # a trained run's policies (its seeds repeated up to --policies), in the env they are evaluated in

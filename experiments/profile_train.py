@@ -54,14 +54,15 @@ def split(full: dict[str, Any], half: dict[str, Any], epochs: int) -> dict[str, 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", default="gpu")
+    ap.add_argument("--preset", default="gpu", help="training preset of every run (gpu, cpu, tiny)")
     ap.add_argument("--steps", type=float, default=5e6, help="phase-1 env steps per seed")
-    ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--task", default="hover")
-    ap.add_argument("--methods", default="ppo,rolah,reforma")
+    ap.add_argument("--seeds", type=int, default=10, help="vmapped seeds per run")
+    ap.add_argument("--task", default="hover", help="the task every run trains on")
+    ap.add_argument("--methods", default="ppo,rolah,reforma", help="the methods to profile, comma-separated")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a config override for every run, e.g. --set score_every=20 --set iters_per_chunk=20")
-    ap.add_argument("--out", default=os.environ.get("OUT", "profile_out"))
+    ap.add_argument("--out", default=os.environ.get("OUT", "profile_out"),
+                    help="folder of the run directories and profile_train.json (default: $OUT or profile_out)")
     args = ap.parse_args(argv)
     bad = [kv for kv in args.set if "=" not in kv]
     if bad:

@@ -212,13 +212,14 @@ def markdown(runs: dict[str, dict[str, Any]], timings: dict[str, float]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dir", type=Path, help="a reproduce --out DIR")
-    ap.add_argument("--stage", default="evaluate", choices=("evaluate", "train"))
-    ap.add_argument("--task", default="gate", choices=("hover", "gate"))
-    ap.add_argument("--controller", default="parity", choices=("parity", "cascade"))
+    ap.add_argument("--stage", default="evaluate", choices=("evaluate", "train"),
+                    help="evaluate: when each condition was made and what it took; train: what each run cost")
+    ap.add_argument("--task", default="gate", choices=("hover", "gate"), help="the runs of this task")
+    ap.add_argument("--controller", default="parity", choices=("parity", "cascade"), help="the runs of this controller")
     ap.add_argument("--command", default="", help="the reproduce command(s) that made the units, for the record")
     ap.add_argument("--versions-from", type=Path, default=None,
                     help="a JSON whose 'versions' to record where DIR has no commands.jsonl (made before it existed)")
-    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--out", type=Path, required=True, help="the JSON file to write")
     args = ap.parse_args(argv)
     if not (args.dir / "store").is_dir() or not (args.dir / "runs").is_dir():
         print(f"error: {args.dir} has no store/ and runs/: not a reproduce --out DIR", file=sys.stderr)

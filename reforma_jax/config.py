@@ -183,7 +183,11 @@ def _tuplify(d: dict) -> dict:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
 
 
-# Presets: the shape of the learner matters more than the physics on a GPU (SPEC §9).
+# Presets: the shape of the learner matters more than the physics on a GPU (SPEC §9). The one table of preset names:
+# `train --preset NAME` trains one run of NAME's per-seed config (envs, steps of both phases, PPO shape), and
+# `reproduce --preset NAME` trains every run of its plan with the same per-seed config (reproduce.PRESETS adds only
+# what a reproduction needs besides: how many seeds, the evaluation episodes, the attack budget, the ablation grids).
+# `--preset auto` is `auto_preset()` in both.
 PRESETS: dict[str, dict[str, Any]] = {
     # One GPU: thousands of envs, large minibatches.
     "gpu": dict(num_envs=4096, unroll=32, total_steps=30_000_000, iters_per_chunk=10, eval_episodes=1024,
@@ -200,8 +204,20 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def auto_preset() -> str:
-    return "cpu" if jax.default_backend() == "cpu" else "gpu"
+def auto_preset(backend: str | None = None) -> str:
+    """What `--preset auto` means, in `train` and `reproduce` alike: "cpu" on a CPU backend, "gpu" on any other.
+    `backend`: a JAX backend name ("cpu", "gpu", "cuda", "tpu", ...); None: this process's (`jax.default_backend()`)."""
+    return "cpu" if (jax.default_backend() if backend is None else backend) == "cpu" else "gpu"
+
+
+def resolve_preset(name: str, backend: str | None = None) -> str:
+    """A `--preset` value → the name of a training preset (a key of PRESETS): "auto" is `auto_preset(backend)`; an
+    unknown name is a ValueError that lists the valid ones."""
+    if name == "auto":
+        return auto_preset(backend)
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid: auto, {', '.join(PRESETS)}")
+    return name
 
 
 def parse_value(text: str) -> Any:
@@ -221,32 +237,40 @@ def parse_value(text: str) -> Any:
 
 def build_config(preset: str, overrides: dict[str, Any], env_shards: int = 1) -> TrainConfig:
     """Preset + overrides → validated TrainConfig. Override keys: TrainConfig fields, PPO fields
-    (`lr`, `ppo.lr`), or task fields (`task.ctrl_hz`, `task.episode_s`, ...). Unknown keys are a ValueError.
+    (`lr`, `ppo.lr`), or task fields (`task.ctrl_hz`, `task.episode_s`, ...), with `-` for `_` alike (`num-envs` is
+    `num_envs` everywhere below); an unknown key, or one field given under two spellings, is a ValueError. `preset`: a
+    key of PRESETS or "auto" (`resolve_preset`).
     `env_shards`: the devices each seed's envs will be split over (reforma_jax/sharding.py); a preset's env count
     is rounded down to fit them (an explicit `num_envs` is not: the mesh refuses it with a clear error)."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
-    base = dict(PRESETS[preset])
+    base = dict(PRESETS[resolve_preset(preset)])
     ppo = dict(base.pop("ppo", {}))
     preset_adapt_steps = base.pop("adapt_steps", None)  # a preset's phase-2 budget applies to REFORMA only
     task_over: dict[str, Any] = {}
     top = {f.name for f in dataclasses.fields(TrainConfig)} - {"ppo", "task_overrides"}
+    given: dict[tuple[str, str], str] = {}  # (where, field) → the key that set it: one field, one key
     for key, val in overrides.items():
-        k = key.replace("-", "_")
-        if k.startswith("ppo."):
-            k = k[4:]
+        k = key.replace("-", "_")  # `num-envs` and `num_envs` are one key, in every check below
+        if k.startswith("ppo.") or (k in PPO_FIELDS and k not in top):
+            k = k.removeprefix("ppo.")
             if k not in PPO_FIELDS:
                 raise ValueError(f"unknown PPO option {key!r}; valid: {', '.join(PPO_FIELDS)}")
-            ppo[k] = coerce(key, val, _PPO_DEFAULTS[k])
+            where = "ppo"
         elif k.startswith("task."):
-            task_over[k[5:]] = val  # checked against the task's own fields by tasks.task_config
+            k, where = k[5:], "task"  # checked against the task's own fields by tasks.task_config
         elif k in top:
-            base[k] = val if k == "worst_k" else coerce(key, val, _TOP_DEFAULTS[k])  # worst_k may be "30%"
-        elif k in PPO_FIELDS:
-            ppo[k] = coerce(key, val, _PPO_DEFAULTS[k])
+            where = "top"
         else:
             raise ValueError(f"unknown option {key!r}; valid: {', '.join(sorted(top))}, PPO fields "
                              f"({', '.join(PPO_FIELDS)}) or task.<field>")
+        if (where, k) in given:
+            raise ValueError(f"options {given[where, k]!r} and {key!r} both set {k}: give it once")
+        given[where, k] = key
+        if where == "ppo":
+            ppo[k] = coerce(key, val, _PPO_DEFAULTS[k])
+        elif where == "task":
+            task_over[k] = val
+        else:
+            base[k] = val if k == "worst_k" else coerce(key, val, _TOP_DEFAULTS[k])  # worst_k may be "30%"
     spec = methods.get(base.get("method", "ppo"))
     base.setdefault("herd_size", spec.herd_size)
     base.setdefault("worst_k", spec.worst_k)
@@ -259,7 +283,7 @@ def build_config(preset: str, overrides: dict[str, Any], env_shards: int = 1) ->
     base["worst_k"] = parse_worst_k(base.get("worst_k", 0), int(base.get("herd_size", 0)))
     k, mb = base["worst_k"], int(ppo.get("num_minibatches", PPOConfig().num_minibatches))
     step = max(k, 1) * int(env_shards)
-    if step > 1 and "num_envs" not in overrides and "num_envs" in base:
+    if step > 1 and ("top", "num_envs") not in given and "num_envs" in base:
         # A preset's env count that k (and each attacker group the env shards) does not divide is rounded down
         # (each attacker gets an equal group, split evenly over the devices).
         n = int(base["num_envs"])

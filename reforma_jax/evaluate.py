@@ -6,10 +6,15 @@ drones, starts and disturbance noise are a function of --seed only (common rando
 - no disturbance; noise X/Y/Z (a^p[i] + N(0, 0.5²)); random X/Y/Z (a^p[i] ~ U(−1, 1));
 - a learned adversary at α ∈ {0.5, 1, 1.5} × α_train, and the paper's literal α ∈ {0.005, 0.01, 0.015} as extra
   rows: for every policy seed and α, --adv-seeds fresh adversaries are trained by the shared PPO core against the
-  frozen policy (--adv-iters PPO iterations × --adv-envs envs × 32 steps each; by default the convergence study's
-  budget per α, `rl.attack.CONVERGED_BUDGET`), --adv-seeds more where their spread exceeds 0.01 (up to
-  --adv-rounds rounds); the strongest on a selection set of --adv-select-episodes episodes of its own counts,
-  scored on the common evaluation episodes.
+  frozen policy (--adv-iters PPO iterations × --adv-envs envs × 32 steps each), --adv-seeds more where their spread
+  exceeds 0.01 (up to --adv-rounds rounds); the strongest on a selection set of --adv-select-episodes episodes of its
+  own counts, scored on the common evaluation episodes.
+
+The attack budget and the episodes come from --preset, picked by backend as `train` picks its preset (auto: cpu on
+a CPU, gpu otherwise): gpu is the paper's protocol (the convergence study's budget per α,
+`rl.attack.CONVERGED_BUDGET`, and 1024 episodes: hours per seed on a CPU); cpu is `reproduce --preset cpu`'s (minutes
+for one run on 2 cores); tiny is for smoke tests. Any budget other than the converged one is said so on stdout and
+in the JSON (`attack_budget_converged`, `note`); the --adv-* options override the preset's.
 
 Output: per run and condition the mean normalized return per seed; per category (noise, random, learned) and
 overall the mean ± std across seeds; a markdown table in the paper's layout, a JSON file with every number and
@@ -33,8 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import checkpoint, prng, rundir, tasks, xla_cache
-from reforma_jax.config import ALPHA_TRAIN, TrainConfig
+from reforma_jax import checkpoint, methods, prng, rundir, tasks, xla_cache
+from reforma_jax.config import ALPHA_TRAIN, TrainConfig, auto_preset
 from reforma_jax.policy import Policy, act_fn, fingerprint, load_policy
 from reforma_jax.rl import attack, rollout
 from reforma_jax.rl.attack import AttackBudget, alpha_key
@@ -57,8 +62,19 @@ def learned_conditions(alpha_train: float = ALPHA_TRAIN, literal: bool = True) -
     return out + ([(f"learned@{a:g}", a) for a in PAPER_ALPHAS] if literal else [])
 
 
+def check_method(run_dir: str | Path) -> None:
+    """CheckpointError "RUN: unknown method X: pass --import MODULE that registers it" where the run's config names a
+    method that is not registered here (a method of the user's own, whose module was not imported). Nothing where
+    there is no readable config: `rundir.open_run` then says what is wrong."""
+    try:
+        methods.check_config(rundir.RunDir(Path(run_dir)).config)
+    except ValueError as e:
+        raise checkpoint.CheckpointError(str(e)) from None
+
+
 def load_run(run_dir: str | Path) -> tuple[TrainConfig, Policy]:
     """A run's config and its policies stacked over seeds."""
+    check_method(run_dir)
     rd, cfg = rundir.open_run(run_dir)
     return cfg, stack([load_policy(f)[0] for f in rd.require_policies()])
 
@@ -285,7 +301,8 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
     out: dict[str, Any] = {"task": task_names.pop(), "controller": controllers.pop(), "physics": physics.pop(),
                            "sim_version": SIM_VERSION, "episodes": episodes,
                            "eval_seed": seed, "alpha_train": alpha_train, "learned_alphas": dict(conds),
-                           "attack_budget": budget.as_dict(), "runs": []}
+                           "attack_budget": budget.as_dict(),
+                           "attack_budget_converged": budget == attack.CONVERGED_BUDGET, "runs": []}
     task_cfg0 = (loaded[0][1].task_config() if task is None
                  else tasks.task_config(task, controller=out["controller"], physics=out["physics"]))
     r_star = oracle_mean(task_cfg0, episodes, seed) if task_cfg0.reward == "distance" else None
@@ -357,65 +374,157 @@ def plot_bars(res: dict[str, Any], path: str | Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def preset_settings(name: str) -> tuple[AttackBudget, int]:
+    """(attack budget, evaluation episodes) of a preset: `reproduce.PRESETS`' (gpu: the paper's protocol,
+    `attack.CONVERGED_BUDGET` and 1024 episodes; cpu: minutes for one run on 2 cores; tiny: smoke tests)."""
+    from reforma_jax import reproduce  # which imports this module
+
+    if name not in reproduce.PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid: auto, {', '.join(reproduce.PRESETS)}")
+    p = reproduce.PRESETS[name]
+    return p.budget, p.episodes
+
+
+def budget_text(budget: AttackBudget) -> str:
+    """The budget in words (`paper.budget_text`)."""
+    from reforma_jax import paper  # which imports this module
+
+    return paper.budget_text(budget.as_dict())
+
+
+def budget_note(budget: AttackBudget, preset: str, episodes: int, learned: bool = True) -> str | None:
+    """What a reader of the results must know where the learned attack is not the paper's (the converged budget,
+    `attack.CONVERGED_BUDGET`), or None where it is (or there is no learned condition)."""
+    if not learned or budget == attack.CONVERGED_BUDGET:
+        return None
+    own, paper_episodes = preset_settings(preset)[0], preset_settings("gpu")[1]
+    how = f"the {preset} preset's" if budget == own else f"the {preset} preset's as the --adv-* options changed it"
+    c = attack.CONVERGED_BUDGET
+    its = [c.iterations, *(it for _, it in c.per_alpha)]
+    lo, hi = (n * c.envs * c.unroll / 1e6 for n in (min(its), max(its)))
+    text = (f"note: the learned adversaries' budget is {how} ({budget_text(budget)}), not the paper's "
+            f"converged one (--preset gpu, rl.attack.CONVERGED_BUDGET: {c.seeds} fresh adversaries, up to "
+            f"{c.seeds * c.rounds}, {lo:.1f}M–{hi:.1f}M env steps each by α): the learned rows are not the paper's "
+            "protocol (a weaker attack reads higher)")
+    if episodes != paper_episodes:
+        text += f"; {episodes} episodes per condition (the paper's protocol: {paper_episodes})"
+    return text
+
+
+def _parser() -> argparse.ArgumentParser:
+    from reforma_jax import reproduce  # the presets (reproduce imports this module)
+
+    def default(field: str) -> str:
+        return ", ".join(f"{n} {getattr(p.budget, field)}" for n, p in reproduce.PRESETS.items())
+
+    b = DEFAULT_BUDGET
     ap = argparse.ArgumentParser(prog="python -m reforma_jax.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
-    ap.add_argument("--episodes", type=int, default=1024)
+    ap.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
+                    help="run directories (train --out), e.g. one per method: a row each, on the same episodes")
+    ap.add_argument("--preset", default="auto", choices=("auto", *reproduce.PRESETS),
+                    help="the attack budget and episodes: auto (cpu on a CPU backend, gpu otherwise, as train "
+                         "picks), " + "; ".join(
+                             f"{n} ({p.budget.seeds} adversaries x {p.budget.env_steps:,} env steps"
+                             + (" at most" if p.budget.per_alpha else "") + f", up to {p.budget.rounds} rounds, "
+                             f"{p.episodes} episodes" + (": the paper's, rl.attack.CONVERGED_BUDGET" if n == "gpu"
+                                                         else "") + ")"
+                             for n, p in reproduce.PRESETS.items()))
+    ap.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                    help=methods.IMPORT_HELP)
+    ap.add_argument("--episodes", type=int, default=None,
+                    help="evaluation episodes per condition and policy seed, the same for every run (common random "
+                         "numbers; default: the preset's, " + ", ".join(f"{n} {p.episodes}" for n, p in
+                                                                        reproduce.PRESETS.items()) + ")")
     ap.add_argument("--seed", type=int, default=12345, help="seed of the evaluation episodes (shared by all runs)")
     ap.add_argument("--task", default=None, help="evaluate on another task than the runs'")
     ap.add_argument("--no-learned", action="store_true", help="skip the learned-adversary conditions")
     ap.add_argument("--no-literal", action="store_true", help="skip the paper's literal α rows")
-    b = DEFAULT_BUDGET
-    ap.add_argument("--adv-seeds", type=int, default=b.seeds)
+    ap.add_argument("--adv-seeds", type=int, default=None,
+                    help=f"fresh adversaries per policy seed, α and round; the strongest counts (default: the "
+                         f"preset's, {default('seeds')})")
     ap.add_argument("--adv-iters", type=int, default=None,
-                    help=f"PPO iterations per adversary at every α (default: the convergence study's, {b.iterations}"
+                    help=f"PPO iterations per adversary at every α (default: the preset's, {default('iterations')}; "
+                         f"gpu, the convergence study's: {b.iterations}"
                          + "".join(f"; {it} at α = {a:g}" for a, it in b.per_alpha) + ")")
-    ap.add_argument("--adv-rounds", type=int, default=b.rounds,
+    ap.add_argument("--adv-rounds", type=int, default=None,
                     help=f"rounds of --adv-seeds adversaries at most: another round where their spread exceeds "
-                         f"{b.spread_limit:g}")
-    ap.add_argument("--adv-envs", type=int, default=b.envs)
-    ap.add_argument("--adv-select-episodes", type=int, default=b.select_episodes,
-                    help="episodes (a set of their own) on which each policy's strongest adversary is picked")
+                         f"{b.spread_limit:g} (default: the preset's, {default('rounds')})")
+    ap.add_argument("--adv-envs", type=int, default=None,
+                    help=f"envs of each adversary's PPO iterations (default: the preset's, {default('envs')})")
+    ap.add_argument("--adv-select-episodes", type=int, default=None,
+                    help="episodes (a set of their own) on which each policy's strongest adversary is picked "
+                         f"(default: the preset's, {default('select_episodes')})")
     ap.add_argument("--store", default=None, metavar="DIR",
                     help="the result store: finished units are kept there and not computed again (default: "
                          "$REFORMA_JAX_STORE or ~/.cache/reforma_jax/store)")
     ap.add_argument("--no-store", action="store_true", help="keep nothing: compute every condition")
+    ap.add_argument("--no-cache", action="store_true",
+                    help="no persistent compilation cache (default: on, as in train and reproduce, in "
+                         "$REFORMA_JAX_XLA_CACHE or ~/.cache/reforma_jax/xla: a repeated evaluation does not compile "
+                         "again)")
     ap.add_argument("--json", default=None, help="write every number to this file")
     ap.add_argument("--md", default=None, help="write the markdown table to this file")
     ap.add_argument("--png", default=None, help="write the bar chart to this file")
+    return ap
+
+
+def _budget(args: argparse.Namespace) -> tuple[str, AttackBudget, int]:
+    """(preset, attack budget, episodes) of the command line: the preset's, with the --adv-* and --episodes given."""
+    preset = auto_preset() if args.preset == "auto" else args.preset
+    budget, episodes = preset_settings(preset)
+    given = {"seeds": args.adv_seeds, "envs": args.adv_envs, "rounds": args.adv_rounds,
+             "select_episodes": args.adv_select_episodes}
+    budget = dataclasses.replace(budget, **{k: v for k, v in given.items() if v is not None})
+    if args.adv_iters is not None:  # one budget for every α
+        budget = dataclasses.replace(budget, iterations=args.adv_iters, per_alpha=())
+    episodes = episodes if args.episodes is None else args.episodes
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    return preset, budget, episodes
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
     args = ap.parse_args(argv)
-    if args.episodes < 1:
-        ap.error(f"--episodes must be >= 1, got {args.episodes}")
     try:
-        budget = dataclasses.replace(DEFAULT_BUDGET, seeds=args.adv_seeds, envs=args.adv_envs, rounds=args.adv_rounds,
-                                     select_episodes=args.adv_select_episodes)
-        if args.adv_iters is not None:  # one budget for every α
-            budget = dataclasses.replace(budget, iterations=args.adv_iters, per_alpha=())
+        methods.import_modules(args.imports)  # before any run's config is read: the methods they register
+        preset, budget, episodes = _budget(args)
         if args.task is not None:
             tasks.task_config(args.task)
     except ValueError as e:
         ap.error(str(e))
+    note = budget_note(budget, preset, episodes, learned=not args.no_learned)
+    print(f"evaluate: preset {preset}, {episodes} episodes per condition" + (
+        "" if args.no_learned or note else f"; learned adversaries: the paper's budget, {budget_text(budget)}"),
+          flush=True)
+    if note:
+        print(note, flush=True)
     try:
         for out in (args.json, args.md, args.png):
             if out:
                 check_writable(out)
         store = Store(None if args.no_store else (args.store or default_root()))
-        res = evaluate_runs(args.run_dirs, episodes=args.episodes, seed=args.seed, task=args.task,
+        if not args.no_cache:
+            xla_cache.enable()
+        res = evaluate_runs(args.run_dirs, episodes=episodes, seed=args.seed, task=args.task,
                             learned=not args.no_learned, literal=not args.no_literal, budget=budget, store=store)
-    except (checkpoint.CheckpointError, ValueError) as e:
+    except (checkpoint.CheckpointError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"interrupted: the finished conditions are kept in {store.root}; the same command continues",
               file=sys.stderr)
         return 130
+    res = {**res, "preset": preset, "note": note}
     table = markdown(res)
     print(table, flush=True)
+    if note:
+        print(note, flush=True)
     if args.json:
         write_json(args.json, res)
     if args.md:
-        Path(args.md).write_text(table)
+        Path(args.md).write_text(table + (f"\n{note}\n" if note else ""))
     if args.png:
         plot_bars(res, args.png)
     return 0

@@ -6,13 +6,21 @@ sees (π(s_t, ā_{t−1}) or π(s_t, ā_{t−1}, z_t) with z_t from an encoder) 
 adaptation module ρ that replaces the privileged latent at deployment. `train.py` builds its programs from the
 record; the PPO core (rl/ppo.py, rl/rollout.py, rl/networks.py) knows none of this.
 
-Adding a method is one `register(Method(...))` call (tests/test_methods.py registers a toy one).
+Adding a method is one `register(Method(...))` call (tests/test_methods.py registers a toy one); the CLIs (`train`,
+`evaluate`, `reproduce`, `render`) reach a method registered in a module of your own with `--import MODULE`
+(`import_modules`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+import importlib
+import importlib.util
+import json
+import os
+import sys
+from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any
 
 from reforma_jax.rl import rma
@@ -79,10 +87,78 @@ def register(method: Method) -> Method:
     return method
 
 
+IMPORT_HINT = "pass --import MODULE that registers it"
+IMPORT_HELP = ("import MODULE first (repeatable): a module on the Python path (the working directory included) or a "
+               ".py file; the methods it registers (reforma_jax.methods.register) can then be named")
+
+
 def get(name: str) -> Method:
     if name not in METHODS:
-        raise ValueError(f"unknown method {name!r}; valid: {', '.join(METHODS)}")
+        raise ValueError(f"unknown method {name!r}; valid: {', '.join(METHODS)} (a method of your own: "
+                         f"{IMPORT_HINT})")
     return METHODS[name]
+
+
+def require_registered(name: Any, where: str) -> None:
+    """ValueError "WHERE: unknown method X: pass --import MODULE that registers it" unless `name` is registered: what
+    a run directory naming a method of a module not imported says."""
+    if isinstance(name, str) and name not in METHODS:
+        raise ValueError(f"{where}: unknown method {name!r}: {IMPORT_HINT} (registered: {', '.join(METHODS)})")
+
+
+def check_config(path: str | Path) -> None:
+    """`require_registered` for the method a run's config.json names; nothing where the file cannot be read as a JSON
+    object (the run directory's own reader says what is wrong with it)."""
+    try:
+        name = json.loads(Path(path).read_text()).get("method")
+    except (OSError, ValueError, AttributeError):
+        return
+    require_registered(name, str(Path(path).parent))
+
+
+def import_modules(specs: Iterable[str]) -> list[str]:
+    """Import each `--import` value, in order, so that the methods it registers (`register`) are known: a module
+    name (`my_methods`, `pkg.methods`: found on sys.path, which for `python -m` includes the working directory) or a
+    Python file (`./my_methods.py`: a path ending in .py, imported under its stem). Returns the imported modules'
+    names. A module that cannot be imported, or raises while it runs, is a ValueError naming it."""
+    done = []
+    for spec in specs:
+        spec = spec.strip()
+        if not spec:
+            raise ValueError("--import: empty module name")
+        try:
+            if spec.endswith(".py") or "/" in spec or "\\" in spec:
+                name = _import_file(Path(spec))
+            else:  # the working directory too, as `python -m` has it (not where main() is called from a script)
+                if os.getcwd() not in sys.path and "" not in sys.path:
+                    sys.path.append(os.getcwd())
+                name = importlib.import_module(spec).__name__
+        except Exception as e:  # noqa: BLE001 (whatever the user's module raises is reported in one line)
+            raise ValueError(f"--import {spec}: cannot import it ({type(e).__name__}: {e})") from None
+        done.append(name)
+    return done
+
+
+def _import_file(path: Path) -> str:
+    """Import a Python file as the module named by its stem (once: a file already imported is not run again)."""
+    path = path.expanduser().resolve()
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {path}")
+    name = path.stem
+    loaded = sys.modules.get(name)
+    if loaded is not None and getattr(loaded, "__file__", None) and Path(loaded.__file__).resolve() == path:
+        return name
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"{path} is not a Python module")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(name, None)
+        raise
+    return name
 
 
 def phase1_twin(name: str) -> str | None:

@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import checkpoint, prng, rundir, tasks
+from reforma_jax import checkpoint, methods, prng, rundir, tasks
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig
 from reforma_jax.policy import Policy, act_fn, load_policy
 from reforma_jax.rl import attack, networks
@@ -414,6 +414,7 @@ def write_video(frames: np.ndarray, out: str | Path, fps: float) -> Path:
 # --- CLI -------------------------------------------------------------------------------------------------------
 def load_for_render(run_dir: str | Path, policy_seed: int = 0) -> tuple[TrainConfig, Policy]:
     """The run's config and the exported policy of seed `policy_seed`."""
+    methods.check_config(rundir.RunDir(Path(run_dir)).config)  # a method of a module not imported: say so
     rd, cfg = rundir.open_run(run_dir)
     have, want = rd.require_policies(), rd.policy(policy_seed)
     if want not in have:
@@ -470,7 +471,10 @@ def render_run(run_dir: str | Path, out: str | Path, *, task: str | None = None,
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m reforma_jax.render", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("run_dir", metavar="RUN_DIR")
+    ap.add_argument("run_dir", metavar="RUN_DIR",
+                    help="a finished run directory (train --out): its exported policy flies")
+    ap.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                    help=methods.IMPORT_HELP + " (the method of RUN_DIR)")
     ap.add_argument("--task", default=None, help="fly another task than the run's (hover, gate, hover-takeoff)")
     ap.add_argument("--disturbance", default="none", help=f"one of {', '.join(DISTURBANCES)}")
     ap.add_argument("--alpha", type=float, default=ALPHA_TRAIN, help="the learned adversary's α (default α_train)")
@@ -479,13 +483,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episode-seed", type=int, default=0, help="the episode's drone, start and noise")
     ap.add_argument("--steps", type=int, default=None, help="policy steps at most (default: the whole episode)")
     ap.add_argument("--nominal", action="store_true", help="fly the nominal CF2X instead of a randomized drone")
-    ap.add_argument("--width", type=int, default=640)
-    ap.add_argument("--height", type=int, default=480)
-    ap.add_argument("--fps", type=float, default=None, help="default: the policy rate (real time)")
-    ap.add_argument("--camera", default="track", choices=("track", "fixed"))
+    ap.add_argument("--width", type=int, default=640, help="frame width in pixels (>= 16)")
+    ap.add_argument("--height", type=int, default=480, help="frame height in pixels (>= 16)")
+    ap.add_argument("--fps", type=float, default=None,
+                    help="frames per second of the video (default: the policy rate, real time)")
+    ap.add_argument("--camera", default="track", choices=("track", "fixed"),
+                    help="track: look at the drone, blended with the task's centre; fixed: a still view of the task's "
+                         "centre")
     ap.add_argument("--distance", type=float, default=CameraSpec.distance, help="camera distance (m)")
-    ap.add_argument("--azimuth", type=float, default=CameraSpec.azimuth, help="degrees")
-    ap.add_argument("--elevation", type=float, default=CameraSpec.elevation, help="degrees")
+    ap.add_argument("--azimuth", type=float, default=CameraSpec.azimuth, help="camera azimuth (degrees)")
+    ap.add_argument("--elevation", type=float, default=CameraSpec.elevation, help="camera elevation (degrees)")
     ap.add_argument("--no-trail", action="store_true", help="do not draw the flown path")
     ap.add_argument("--adv-iters", type=int, default=VIDEO_BUDGET.iterations, help="learned: PPO iterations")
     ap.add_argument("--adv-envs", type=int, default=VIDEO_BUDGET.envs, help="learned: envs per iteration")
@@ -493,6 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--adv-seed", type=int, default=0, help="learned: the adversary's seed")
     args = ap.parse_args(argv)
     try:
+        methods.import_modules(args.imports)  # before the run's config is read: the method it names
         if args.disturbance not in DISTURBANCES:
             raise ValueError(f"unknown disturbance {args.disturbance!r}; valid: {', '.join(DISTURBANCES)}")
         if args.task is not None:

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from reforma_jax import evaluate, methods, paper, runlog
+from reforma_jax import config, evaluate, methods, paper, runlog
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig, build_config
 from reforma_jax.rl import attack
 from reforma_jax.rl.attack import AttackBudget, alpha_key
@@ -54,15 +54,19 @@ ONLY = {"table2": ("train", "evaluate", "tables"), "table3": ("train", "evaluate
 
 @dataclasses.dataclass(frozen=True)
 class Preset:
-    """Every knob of a reproduction, as data."""
+    """Every knob of a reproduction, as data. `name` is a training preset (`reforma_jax.config.PRESETS`, the one
+    table of preset names that `train` and `reproduce` share): every run of the plan trains with its per-seed config,
+    the env steps of both phases included (`steps` and `adapt_steps` default to the training preset's). What a
+    reproduction adds is its own: how many seeds per method, the evaluation episodes and attack budget, the ablation
+    grids, and `train_overrides` (tiny: 1-s training episodes)."""
 
     name: str
-    train_preset: str  # reforma_jax.config preset of every training run
-    seeds: int
-    steps: int  # phase-1 env steps per seed
-    adapt_steps: int  # phase-2 env steps per seed (REFORMA, REFORMA-n)
+    seeds: int  # training seeds per method (vmapped in one program per run)
     episodes: int  # evaluation episodes per condition (common random numbers)
     budget: AttackBudget
+    train_preset: str = ""  # reforma_jax.config preset of every training run ("": `name`)
+    steps: int = 0  # phase-1 env steps per seed (0: the training preset's `total_steps`)
+    adapt_steps: int = 0  # phase-2 env steps per seed, REFORMA and REFORMA-n (0: the training preset's)
     train_overrides: tuple[tuple[str, Any], ...] = ()
     table4_grid: tuple[tuple[int, str], ...] = tuple(paper.TABLE4_PAPER)
     table4_seeds: int = 5
@@ -72,19 +76,37 @@ class Preset:
     fig4_episodes: tuple[int, int] = (16, 64)  # staircase episodes, calibration episodes
     eval_seed: int = 12345
 
+    def __post_init__(self):
+        train_preset = self.train_preset or self.name
+        if train_preset not in config.PRESETS:
+            raise ValueError(f"reproduction preset {self.name!r}: unknown training preset {train_preset!r}; valid: "
+                             f"{', '.join(config.PRESETS)}")
+        t = config.PRESETS[train_preset]
+        object.__setattr__(self, "train_preset", train_preset)
+        object.__setattr__(self, "steps", int(self.steps or t["total_steps"]))
+        object.__setattr__(self, "adapt_steps", int(self.adapt_steps or t["adapt_steps"]))
 
+
+# One entry per training preset, under its name: `--preset cpu` trains the cpu preset's runs (8M + 1M env steps per
+# seed) in `train` and in `reproduce` alike.
 PRESETS = {
-    "gpu": Preset("gpu", "gpu", seeds=10, steps=30_000_000, adapt_steps=10_000_000, episodes=1024,
-                  budget=attack.CONVERGED_BUDGET),
-    "cpu": Preset("cpu", "cpu", seeds=2, steps=4_000_000, adapt_steps=500_000, episodes=128,
+    "gpu": Preset("gpu", seeds=10, episodes=1024, budget=attack.CONVERGED_BUDGET),
+    "cpu": Preset("cpu", seeds=2, episodes=128,
                   budget=AttackBudget(seeds=2, iterations=20, envs=256, select_episodes=64, rounds=3), table4_seeds=2),
-    "tiny": Preset("tiny", "tiny", seeds=2, steps=1024, adapt_steps=256, episodes=8,
+    "tiny": Preset("tiny", seeds=2, episodes=8,
                    budget=AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2, select_episodes=8,
                                       rounds=3),
                    train_overrides=(("task.episode_s", 1.0),), table4_grid=((10, "30%"),), table4_seeds=2,
                    fig3_multiples=(0.0, 1.0, 1.5), fig4_levels=(0.0, 0.5, 1.0), fig4_every=20,
                    fig4_episodes=(2, 4)),
 }
+
+
+def preset_for(name: str, device: str) -> Preset:
+    """`--preset NAME` for the device a plan is for (a DEVICE_NAMES key): "auto" is `config.auto_preset`'s choice, as
+    in `train` (cpu on a CPU, gpu on a GPU); an unknown name is a ValueError that lists the valid ones."""
+    return PRESETS[config.resolve_preset(name, "cpu" if device == "cpu" else "gpu")]
+
 
 # Rates for --dry-run's estimates before anything has run in DIR (then DIR/timings.json replaces them), per device
 # (`--estimate-for`; by default this machine's): env steps/s of all seeds together per kind of training run
@@ -774,7 +796,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m reforma_jax.reproduce", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, metavar="DIR", help="the result store and every artifact")
-    ap.add_argument("--preset", default="auto", help=f"auto (gpu on a GPU, tiny on a CPU), {', '.join(PRESETS)}")
+    ap.add_argument("--preset", default="auto",
+                    help=f"auto (as in train: cpu on a CPU, gpu on a GPU), {', '.join(PRESETS)}: the training presets "
+                         "of these names, with the reproduction's seeds, episodes and attack budget (tiny: a whole "
+                         "plan on a CPU in minutes; --dry-run first)")
     ap.add_argument("--controllers", default="parity,cascade", help="parity, cascade or both (comma-separated)")
     ap.add_argument("--physics", default="rigid", choices=PHYSICS,
                     help="what steps the drone in every run: rigid (default), the free body in closed form; mjx, "
@@ -782,9 +807,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tasks", default=None, help="hover, gate or both (default: both, or the task --only names)")
     ap.add_argument("--seeds", type=int, default=None, help="training seeds per method (default: the preset's)")
     ap.add_argument("--methods", default=None,
-                    help="the methods of Tables II–III, comma-separated (default: every registered method; Fig. 3 "
-                         "and 4 always use the methods with an adaptation module)")
-    ap.add_argument("--only", default=None, help=f"stages or artifacts, e.g. table2,fig3 ({', '.join(ONLY)})")
+                    help="the methods of Tables II–III, comma-separated (default: every registered method, those of "
+                         "--import included; Fig. 3 and 4 always use the methods with an adaptation module)")
+    ap.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                    help=methods.IMPORT_HELP + " in --methods (and enter Tables II–III by default)")
+    artifacts = "; ".join(f"{k}: {', '.join(v)}" for k, v in ONLY.items())  # each with the stages it needs
+    ap.add_argument("--only", default=None, metavar="ITEM[,ITEM...]",
+                    help=f"what to make, comma-separated: stages ({', '.join(STAGES)}) or artifacts, each with the "
+                         f"stages it needs ({artifacts}; table2 "
+                         "is hover's, table3 gate's); the report is always written, e.g. --only table2,fig3 "
+                         "(default: everything)")
     ap.add_argument("--dry-run", action="store_true", help="print the plan with estimated device time; run nothing")
     ap.add_argument("--estimate-for", choices=("gpu", "h100", "h200", "cpu"), default=None,
                     help="the device the plan is for: its measured rates and, with --preset auto, its preset "
@@ -795,18 +827,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ahead", choices=("auto", "on", "off"), default="auto",
                     help="compile each unit's programs while the unit before it runs (auto: on where a GPU runs the "
                          "units, off on a CPU, where compiling and running share the cores)")
-    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar per stage")
     args = ap.parse_args(argv)
     try:
+        methods.import_modules(args.imports)  # before the plan names its methods
         import jax
 
         backend = jax.default_backend()
         here = device_of(backend, jax.devices()[0].device_kind)
         device = {"gpu": "h100"}.get(args.estimate_for, args.estimate_for) or here  # the device the plan is for
-        name = ("tiny" if device == "cpu" else "gpu") if args.preset == "auto" else args.preset
-        if name not in PRESETS:
-            raise ValueError(f"unknown preset {name!r}; valid: auto, {', '.join(PRESETS)}")
-        preset = PRESETS[name]
+        preset = preset_for(args.preset, device)
         if args.seeds is not None:
             if args.seeds < 1:
                 raise ValueError(f"--seeds must be >= 1, got {args.seeds}")

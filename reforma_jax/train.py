@@ -8,7 +8,11 @@ the host loop around it only logs, evaluates and checkpoints (one device→host 
   RARL/ROLAH/REFORMA the worst-k herd (paper eq. 3): the k attackers' own PPO updates and periodic re-scoring.
   REFORMA's protagonist is π(s_t, ā_{t−1}, z_t) with the factor encoder μ trained through its loss (eq. 4).
 - Phase 2 (REFORMA, REFORMA-n): π, μ and the herd frozen; the adaptation module ρ learns ẑ_t ≈ z_t from the
-  history by MSE (eq. 5–6), one Adam step per env step, while the policy acts with ẑ (DAgger) under attack.
+  history by supervised regression, not PPO: MSE to μ's z_t (eq. 5–6) with its own Adam optimizer
+  (`rma.adapt_step`: lr `adapt_lr`, gradient clip 1.0), one step per env step, while the policy acts with ẑ (DAgger)
+  under attack. PPO trains the protagonist, μ through it, and the adversaries; ρ alone is regressed.
+- Seed i of a `--seeds N` run is a run with `--seed i`: its PRNG key and its evaluation episodes come from that seed
+  alone (`seed_keys_for`, `eval_keys_for`).
 
     python -m reforma_jax.train hover                     # REFORMA, preset by backend (GPU: thousands of envs)
     python -m reforma_jax.train gate --method ppo --seeds 10 --steps 2e7 --controller cascade
@@ -185,7 +189,8 @@ def deployment_policy(cfg: TrainConfig, carry: AdaptCarry) -> pol.Policy:
 
 
 def make_adapt(cfg: TrainConfig, mesh: Any = None) -> Trainer:
-    """Phase 2's programs for a REFORMA `cfg` on `mesh` (memoized like `make_train`)."""
+    """Phase 2's programs for a REFORMA `cfg` on `mesh` (memoized like `make_train`). ρ is not a PPO learner: its
+    chunk regresses ρ(history) onto μ's z_t by MSE with ρ's own Adam (`rma.adapt_step`, one step per env step)."""
     return _make_adapt(cfg, shd.single_device_mesh() if mesh is None else mesh)
 
 
@@ -210,7 +215,8 @@ def _make_adapt(cfg: TrainConfig, mesh: Any) -> Trainer:
         return stack([init(index(phase1, i), kk) for i, kk in enumerate(keys)])
 
     def env_step(c: AdaptCarry, key: jax.Array):
-        """One env step: ρ takes an Adam step on MSE(ẑ_t, z_t) and the policy acts with its ẑ_t (DAgger)."""
+        """One env step: ρ takes a supervised Adam step on MSE(ẑ_t, z_t) (no reward, no PPO) and the policy acts with
+        its ẑ_t (DAgger)."""
         s, prot = c.env_state, c.protagonist
         w = jax.vmap(history.window)(s.history, s.t)
         z = networks.latent(prot, s.obs, s.priv, networks.side_input(prot, s.prev_state, s.last_ap))
@@ -238,7 +244,9 @@ def _make_adapt(cfg: TrainConfig, mesh: Any) -> Trainer:
 
 
 def seed_keys_for(cfg: TrainConfig) -> jax.Array:
-    """Seed i of a run uses PRNGKey(cfg.seed + i): a vmapped run's seed i equals a single run with --seed i."""
+    """Seed i of a run uses PRNGKey(cfg.seed + i): a vmapped run's seed i equals a single run with --seed i (its
+    evaluation episodes too: `eval_keys_for`; the same up to float32 summation order, which vmapping batches
+    differently)."""
     return jax.vmap(jax.random.PRNGKey)(jnp.arange(cfg.seeds) + cfg.seed)
 
 
@@ -250,9 +258,10 @@ def _mean(x: np.ndarray) -> float:
 # --- the host loop --------------------------------------------------------------------------------------------
 def _compiled(program: Trainer, carry: Any, eval_keys: jax.Array | None = None) -> tuple[Any, Any, float]:
     """The seeds-vmapped chunk and evaluation compiled for this carry's shapes (once per program and shapes: a resume
-    or a `precompile`d run in the same process neither retraces nor recompiles), and the compile seconds; without
-    `eval_keys` the evaluation is jitted only (compiled at its first call). The carry must be placed on the program's
-    mesh (`sharding.place`); the chunk returns it on the same shardings."""
+    or a `precompile`d run in the same process neither retraces nor recompiles), and the compile seconds. The
+    evaluation takes every seed's own episodes (`eval_keys` [seeds, N, 2], `seeds_eval_keys_for`); without
+    `eval_keys` it is jitted only (compiled at its first call). The carry must be placed on the program's mesh
+    (`sharding.place`); the chunk returns it on the same shardings."""
     key = (jax.tree.structure(carry), tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(carry)),
            None if eval_keys is None else eval_keys.shape)
     t0 = time.perf_counter()
@@ -266,7 +275,7 @@ def _compiled(program: Trainer, carry: Any, eval_keys: jax.Array | None = None) 
 
         what = {"config": program.cfg.to_dict(), "mesh": dict(program.mesh.shape)}
         compiled = xla_cache.compile_program(chunk, (carry,), key=what, donate_argnums=(0,), name="chunk")
-        evaluate = jax.vmap(program.evaluate, in_axes=(0, None), spmd_axis_name=shd.SEEDS)
+        evaluate = jax.vmap(program.evaluate, spmd_axis_name=shd.SEEDS)  # each seed its own episodes [S, N, 2]
         if eval_keys is None:
             evaluate = jax.jit(evaluate)
         else:
@@ -289,7 +298,7 @@ def precompile(cfg: TrainConfig, *, devices: int | None = None, phase1: bool = T
         raise ValueError("precompile: one process only (several processes compile together in `run`)")
     t0 = time.perf_counter()
     mesh = shd.make_mesh(cfg, devices)
-    eval_keys, seed_keys = eval_keys_for(cfg), seed_keys_for(cfg)
+    eval_keys, seed_keys = seeds_eval_keys_for(cfg), seed_keys_for(cfg)
     trainer = make_train(cfg, mesh)
     carry = shd.place(mesh, trainer.init_seeds(seed_keys))
     if phase1:
@@ -395,9 +404,22 @@ def _restore(ckpt_dir: Path, template: Any, cfg: TrainConfig) -> Any:
     return carry
 
 
-def eval_keys_for(cfg: TrainConfig) -> jax.Array:
-    """The run's deterministic evaluation episodes (the same for every seed and phase)."""
-    return jax.random.split(prng.stream(jax.random.PRNGKey(cfg.seed), "train/eval-episodes"), cfg.eval_episodes)
+def eval_keys_for(cfg: TrainConfig, seed_index: int = 0) -> jax.Array:
+    """Seed `seed_index`'s deterministic evaluation episodes [eval_episodes, 2], the same in both phases: drawn from
+    PRNGKey(cfg.seed + seed_index) alone, so seed i of a `--seeds N` run is evaluated on the episodes of a run with
+    `--seed i` (and a 1-seed run on the episodes it always had). Every seed: `seeds_eval_keys_for`."""
+    if not 0 <= seed_index < cfg.seeds:
+        raise ValueError(f"seed_index must be in 0 .. {cfg.seeds - 1} (seeds = {cfg.seeds}), got {seed_index}")
+    return _eval_keys(jax.random.PRNGKey(cfg.seed + seed_index), cfg.eval_episodes)
+
+
+def seeds_eval_keys_for(cfg: TrainConfig) -> jax.Array:
+    """Every seed's evaluation episodes [seeds, eval_episodes, 2] (row i: `eval_keys_for(cfg, i)`)."""
+    return jax.vmap(lambda k: _eval_keys(k, cfg.eval_episodes))(seed_keys_for(cfg))
+
+
+def _eval_keys(seed_key: jax.Array, episodes: int) -> jax.Array:
+    return jax.random.split(prng.stream(seed_key, "train/eval-episodes"), episodes)
 
 
 # config entries that only phase 2 reads: a run may share phase 1 with a run that differs in these and the method
@@ -461,7 +483,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
         runlog.write_json(rd.config, cfg.to_dict())
         runlog.write_json(rd.versions, versions())
     writer = runlog.tb_writer(rd.path) if tensorboard and primary else None
-    kw = dict(max_chunks=max_chunks, eval_keys=eval_keys_for(cfg), t_start=t_start, deadline=deadline,
+    kw = dict(max_chunks=max_chunks, eval_keys=seeds_eval_keys_for(cfg), t_start=t_start, deadline=deadline,
               opts={"writer": writer, "progress": progress, "progress_fn": progress_fn})
 
     trainer = make_train(cfg, mesh)
@@ -533,7 +555,11 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m reforma_jax.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("task", help=f"one of: {', '.join(tasks.TASKS)}")
-    p.add_argument("--method", default=None, help=f"{', '.join(methods.names())} (default {methods.DEFAULT})")
+    p.add_argument("--method", default=None,
+                   help=f"{', '.join(methods.names())} (default {methods.DEFAULT}), or one that an --import module "
+                        "registers")
+    p.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                   help=methods.IMPORT_HELP + " with --method")
     p.add_argument("--herd-size", type=int, default=None, help="m adversaries (rarl 1, rolah/reforma 10)")
     p.add_argument("--worst-k", default=None, help="k worst adversaries that attack: an integer or e.g. 30%%")
     p.add_argument("--alpha", type=float, default=None, help="NR-MDP adversary strength α in [0, 1]")
@@ -545,7 +571,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default=None, help="parity (default, the paper's environment) or cascade")
     p.add_argument("--physics", default=None, choices=PHYSICS,
                    help="rigid (default): the drone's free body in closed form; mjx: mjx.step, the reference")
-    p.add_argument("--preset", default="auto", help=f"auto (by backend), {', '.join(PRESETS)}")
+    p.add_argument("--preset", default="auto", help=f"auto (cpu on a CPU, gpu on a GPU, as in reproduce and evaluate), "
+                                                     f"{', '.join(PRESETS)}")
     p.add_argument("--out", default=None, help="run directory (default runs/<task>-<method>-<time>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue the run saved in RUN_DIR")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -555,7 +582,7 @@ def _parser() -> argparse.ArgumentParser:
                         "differ on --resume")
     p.add_argument("--distributed", action="store_true",
                    help="several processes (hosts): call jax.distributed.initialize() first, which detects SLURM, "
-                        "Open MPI, ... (README, 'Several hosts')")
+                        "Open MPI, ... (docs/several-hosts.md)")
     p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                    help="with --distributed: process 0's address (else detected, or $JAX_COORDINATOR_ADDRESS)")
     p.add_argument("--num-processes", type=int, default=None, help="with --distributed: the number of processes")
@@ -585,6 +612,10 @@ def launch_error(coordinator_address: str | None, num_processes: int | None, pro
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
+    try:
+        methods.import_modules(args.imports)  # before the config is built (or a resumed one read): its methods
+    except ValueError as e:
+        parser.error(str(e))
     launch = {"coordinator_address": args.coordinator, "num_processes": args.num_processes,
               "process_id": args.process_id}
     if any(v is not None for v in launch.values()) and not args.distributed:

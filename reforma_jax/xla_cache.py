@@ -1,7 +1,7 @@
 """The persistent XLA compilation cache: a program compiled once (same shapes, same jax) loads from disk in later
 processes instead of compiling again; and the traced programs kept beside it (`compile_program`, `KeptJit`), so that
-a later process neither traces nor lowers them either. On by default in `reproduce` and `train` (`--no-cache` turns
-both off)."""
+a later process neither traces nor lowers them either. On by default in `train`, `evaluate` and `reproduce`
+(`--no-cache` turns both off)."""
 
 from __future__ import annotations
 

@@ -161,8 +161,10 @@ def test_brax_ppo_trains_on_the_hover_task_and_compiles_once():
 
 
 def test_brax_options():
-    with pytest.raises(ValueError, match="privileged"):
+    with pytest.raises(ValueError, match=r"unknown privileged option 'critics'; valid: none, obs, critic"):
         BraxQuadrotor(privileged="critics")
+    with pytest.raises(ValueError, match=r"privileged='info' is now called 'critic'"):  # one set for brax and gym
+        BraxQuadrotor(privileged="info")
     with pytest.raises(ValueError, match="no effect"):
         BraxQuadrotor(adversary="random")
     with pytest.raises(ValueError, match="unknown adversary"):
@@ -198,7 +200,7 @@ def _check_step(env, out, prev=None):
 
 
 def test_gym_vector_env_spaces_seeding_and_same_step_autoreset_match_the_task_env():
-    env = _vec(AutoresetMode.SAME_STEP, privileged="info")
+    env = _vec(AutoresetMode.SAME_STEP, privileged="critic")  # e_t for the critic: info['privileged']
     assert isinstance(env, gym.vector.VectorEnv) and env.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
     assert env.single_observation_space == gym.spaces.Box(-np.inf, np.inf, (20,), np.float32)
     assert env.action_space.shape == (B, 4) and env.action_space.dtype == np.float32
@@ -303,8 +305,10 @@ def test_gym_disabled_autoreset_and_reset_mask():
         QuadrotorVectorEnv(0)
     with pytest.raises(ValueError, match="autoreset_mode"):
         QuadrotorVectorEnv(B, autoreset_mode="Always")
-    with pytest.raises(ValueError, match="privileged"):
-        QuadrotorVectorEnv(B, privileged="critic")
+    with pytest.raises(ValueError, match=r"privileged='info' is now called 'critic'.*valid: none, obs, critic"):
+        QuadrotorVectorEnv(B, privileged="info")  # gymnasium's former name
+    with pytest.raises(ValueError, match=r"unknown privileged option 'critics'; valid: none, obs, critic"):
+        QuadrotorVectorEnv(B, privileged="critics")
     env = _vec("Disabled")
     assert env.metadata["autoreset_mode"] == AutoresetMode.DISABLED
     with pytest.raises(RuntimeError, match="reset"):

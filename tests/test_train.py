@@ -109,7 +109,7 @@ def test_resume_equals_uninterrupted_run_bit_for_bit(tmp_path):
     policy, meta = load_policy(RunDir(tmp_path / "full").policy(1))
     assert meta["task"] == "hover" and meta["obs_dim"] == 20
     env = train.make_train(cfg).env
-    keys = train.eval_keys_for(cfg)
+    keys = train.eval_keys_for(cfg, seed_index=1)  # seed 1's own episodes
     ret = jax.jit(lambda k: rollout.episode_returns(env, act_fn(policy), k))(keys)
     assert float(jnp.mean(ret)) == pytest.approx(full["normalized_return_per_seed"][1], abs=1e-5)
 
@@ -132,9 +132,9 @@ def test_tiny_hover_run_learns(tmp_path):
     over = {k: parse_value(v) for k, v in sets.items()}
     cfg = build_config("tiny", {"num_envs": 128, "total_steps": 800_000, "seeds": 2, **over})
     tr = train.make_train(cfg)
-    keys = train.eval_keys_for(cfg)  # the run's own episodes
-    ev = jax.jit(lambda k: jnp.mean(tr.evaluate(tr.init(k), keys)))
-    untrained = np.array([float(ev(k)) for k in train.seed_keys_for(cfg)])
+    ev = jax.jit(lambda k, keys: jnp.mean(tr.evaluate(tr.init(k), keys)))
+    untrained = np.array([float(ev(k, train.eval_keys_for(cfg, i)))  # each seed on the run's own episodes
+                          for i, k in enumerate(train.seed_keys_for(cfg))])
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(("--xla_backend_opt",
                                                                                                "--xla_llvm_disable")))
     cmd = [sys.executable, "-m", "reforma_jax.train", "hover", "--method", "ppo", "--preset", "tiny", "--num-envs",

@@ -15,7 +15,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from reforma_jax.envs.brax_env import BraxQuadrotor, brax_training_compat
-from reforma_jax.envs.core import ADVERSARIES, PRIV_DIM, Core, random_adversary
+from reforma_jax.envs.core import ADVERSARIES, PRIV_DIM, PRIVILEGED, Core, random_adversary
 
 if TYPE_CHECKING:
     from reforma_jax.envs.gym_env import QuadrotorVectorEnv
@@ -36,6 +36,7 @@ def __getattr__(name: str) -> Any:
 __all__ = [
     "ADVERSARIES",
     "PRIV_DIM",
+    "PRIVILEGED",
     "BraxQuadrotor",
     "Core",
     "QuadrotorVectorEnv",

@@ -28,8 +28,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from reforma_jax import tasks
 from reforma_jax.envs import core as K
 
-BRAX_PRIVILEGED = ("none", "obs", "critic")
-
 
 class BraxQuadrotor(Env):
     """A quadrotor task (hover, gate, hover-takeoff) behind brax's `Env` interface; one env, unbatched.
@@ -38,7 +36,7 @@ class BraxQuadrotor(Env):
     (e.g. `episode_s=5.0`, `randomize=False`, `alpha_range=(0.0, 0.5)`). Per-episode Table I randomization is the
     task env's own, inside `reset`.
 
-    privileged: what the agent sees.
+    privileged: what the agent sees (`envs.core.PRIVILEGED`, the names the gymnasium adapter takes too).
       'none': obs = (s_t, ā_{t−1}) [20];
       'obs': obs = (s_t, ā_{t−1}, e_t) [27], the policy sees the privileged e_t too;
       'critic': obs = {'state': (s_t, ā_{t−1}) [20], 'privileged_state': (s_t, ā_{t−1}, e_t) [27]}, brax's
@@ -64,7 +62,7 @@ class BraxQuadrotor(Env):
         clip_actions: bool = True,
         **task_overrides: Any,
     ):
-        self.privileged = K.check_privileged(privileged, BRAX_PRIVILEGED)
+        self.privileged = K.check_privileged(privileged)
         self.core = K.Core.make(
             task,
             controller,

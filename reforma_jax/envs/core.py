@@ -109,10 +109,20 @@ def with_privileged(obs: jax.Array, priv: jax.Array) -> jax.Array:
     return jnp.concatenate([obs, priv], axis=-1)
 
 
-Privileged = Literal["none", "obs", "critic", "info"]
+Privileged = Literal["none", "obs", "critic"]
+# What the agent sees besides (s_t, ā_{t−1}), one set of names for the brax and the gymnasium adapter alike: nothing;
+# e_t appended to the observation; e_t for the critic only (brax: obs['privileged_state']; gymnasium:
+# info['privileged']).
+PRIVILEGED: tuple[str, ...] = ("none", "obs", "critic")
+RENAMED = {"info": "critic"}  # gymnasium's name for 'critic' before the two adapters shared one set
 
 
-def check_privileged(privileged: str, valid: tuple[str, ...]) -> str:
-    if privileged not in valid:
-        raise ValueError(f"unknown privileged option {privileged!r}; valid: {', '.join(valid)}")
+def check_privileged(privileged: str) -> str:
+    """`privileged` if it is one of PRIVILEGED, else a ValueError that names the valid ones (and, for a former name,
+    the one it became)."""
+    if isinstance(privileged, str) and privileged in RENAMED:
+        raise ValueError(f"privileged={privileged!r} is now called {RENAMED[privileged]!r} (e_t for the critic only; "
+                         f"the same for brax and gymnasium); valid: {', '.join(PRIVILEGED)}")
+    if not isinstance(privileged, str) or privileged not in PRIVILEGED:
+        raise ValueError(f"unknown privileged option {privileged!r}; valid: {', '.join(PRIVILEGED)}")
     return privileged

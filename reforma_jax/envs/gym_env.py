@@ -26,8 +26,6 @@ from gymnasium.vector.utils import batch_space
 from reforma_jax import tasks
 from reforma_jax.envs import core as K
 
-GYM_PRIVILEGED = ("none", "obs", "info")
-
 
 class QuadrotorVectorEnv(gym.vector.VectorEnv):
     """`num_envs` quadrotor task envs as a `gymnasium.vector.VectorEnv`.
@@ -35,8 +33,9 @@ class QuadrotorVectorEnv(gym.vector.VectorEnv):
     `QuadrotorVectorEnv(num_envs, task="hover", controller="parity", autoreset_mode="NextStep", **task_overrides)`;
     `task_overrides` go to `tasks.make` (e.g. `episode_s=5.0`).
 
-    privileged: 'none': obs = (s_t, ā_{t−1}) [num_envs, 20]; 'obs': (s_t, ā_{t−1}, e_t) [num_envs, 27];
-      'info': obs [num_envs, 20] and e_t in `info['privileged']` [num_envs, 7] (for an asymmetric critic).
+    privileged (`envs.core.PRIVILEGED`, the names the brax adapter takes too): 'none': obs = (s_t, ā_{t−1})
+      [num_envs, 20]; 'obs': (s_t, ā_{t−1}, e_t) [num_envs, 27]; 'critic': obs [num_envs, 20] and e_t in
+      `info['privileged']` [num_envs, 7], for an asymmetric critic (formerly 'info', now a ValueError naming 'critic').
     disturbance, alpha, adversary, clip_actions: fixed for the env's life, see `reforma_jax.envs.core.Core.make`.
 
     Spaces: observations Box(−inf, inf, float32), actions Box(−1, 1, (num_envs, 4), float32). step returns
@@ -68,7 +67,7 @@ class QuadrotorVectorEnv(gym.vector.VectorEnv):
         self.num_envs = int(num_envs)
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
         self.metadata = {"autoreset_mode": self.autoreset_mode}
-        self.privileged = K.check_privileged(privileged, GYM_PRIVILEGED)
+        self.privileged = K.check_privileged(privileged)
         self.core = K.Core.make(
             task,
             controller,
@@ -78,7 +77,7 @@ class QuadrotorVectorEnv(gym.vector.VectorEnv):
             clip_actions=clip_actions,
             **task_overrides,
         )
-        obs_dim = tasks.OBS_DIM + (K.PRIV_DIM if privileged == "obs" else 0)
+        obs_dim = tasks.OBS_DIM + (K.PRIV_DIM if self.privileged == "obs" else 0)
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (tasks.ACT_DIM,), np.float32)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -111,7 +110,7 @@ class QuadrotorVectorEnv(gym.vector.VectorEnv):
         return obs.copy()
 
     def _info(self, priv: jax.Array, mask: np.ndarray | None = None) -> dict[str, Any]:
-        if self.privileged != "info":
+        if self.privileged != "critic":
             return {}
         mask = np.ones(self.num_envs, bool) if mask is None else mask
         return {"privileged": np.array(priv, dtype=np.float32), "_privileged": mask.copy()}

@@ -2,7 +2,11 @@
 
 Phase 1 (eq. 4): z_t = μ(e_t, s_t, s_{t−1}, a^p_{t−1}, ā_{t−1}) ∈ R^8, trained end to end with the protagonist
 π_θ(s_t, ā_{t−1}, z_t) by the shared PPO core (μ's parameters live in `ACParams.encoder`).
-Phase 2 (eq. 5–6): π and μ frozen; ρ maps the last H steps of (s, ā, a^p) to ẑ_t, trained by MSE to z_t.
+Phase 2 (eq. 5–6): π and μ frozen; ρ maps the last H steps of (s, ā, a^p) to ẑ_t. ρ is not trained by the PPO core:
+its training is supervised regression, MSE(ẑ_t, z_t) with μ's z_t as the target (no reward, no value, no policy
+gradient), by its own optimizer (`adapt_optimizer`: Adam, gradient clip 1.0), one step per env step of an online
+rollout in which the policy acts with ẑ_t (DAgger; `adapt_step`, called by `train.make_adapt`), as the paper
+specifies.
 Deployment: π(s_t, ā_{t−1}, ρ(history)), which sees no privileged input. With ρ frozen, a long rollout (the
 learned attack's) carries ρ's blocks from step to step instead (`rho_step`): the same ẑ, far fewer operations.
 
@@ -226,7 +230,7 @@ def rho_step(prot: ACParams, rho: Params, cache: RhoCache, history: jax.Array, t
 
 @struct.dataclass
 class AdaptState:
-    """ρ's parameters and Adam state (phase 2's learner)."""
+    """ρ's parameters and its own Adam state (phase 2's learner: supervised, outside the PPO core)."""
 
     rho: Params
     opt_state: optax.OptState
@@ -234,6 +238,8 @@ class AdaptState:
 
 
 def adapt_optimizer(lr: float) -> optax.GradientTransformation:
+    """ρ's optimizer, separate from PPO's: Adam at `lr` (`TrainConfig.adapt_lr`) after clipping the gradient's global
+    norm to 1.0."""
     return optax.chain(optax.clip_by_global_norm(1.0), optax.adam(lr))
 
 
@@ -260,7 +266,8 @@ def adapt_loss(rho: Params, prot: ACParams, w: jax.Array, z: jax.Array, variant:
 
 def adapt_step(state: AdaptState, prot: ACParams, w: jax.Array, z: jax.Array, variant: str,
                lr: float) -> tuple[AdaptState, jax.Array, jax.Array]:
-    """One Adam step on MSE(ρ(w), z) → (new state, loss before the step, ẑ before the step [B, latent])."""
+    """One supervised Adam step on MSE(ρ(w), z), z the fixed target → (new state, loss before the step, ẑ before the
+    step [B, latent])."""
     (loss, z_hat), grads = jax.value_and_grad(adapt_loss, has_aux=True)(state.rho, prot, w, z, variant)
     updates, opt_state = adapt_optimizer(lr).update(grads, state.opt_state, state.rho)
     return AdaptState(optax.apply_updates(state.rho, updates), opt_state, state.step + 1), loss, z_hat

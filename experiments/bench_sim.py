@@ -132,10 +132,13 @@ def bench_crazyflow(n: int, steps: int, repeats: int) -> dict | None:
 
         return jax.lax.scan(body, data, jnp.arange(steps, dtype=jnp.float32))[0].states.pos
 
-    import crazyflow
+    from importlib.metadata import PackageNotFoundError, version
 
-    row = _row("crazyflow", n, steps, *_time(run, sim.data, repeats=repeats))
-    return row | {"version": getattr(crazyflow, "__version__", "0.4.0")}
+    try:
+        cf_version = version("crazyflow")
+    except PackageNotFoundError:  # on the path without its package metadata (unpacked wheels)
+        cf_version = None
+    return _row("crazyflow", n, steps, *_time(run, sim.data, repeats=repeats)) | {"version": cf_version}
 
 
 def main() -> None:

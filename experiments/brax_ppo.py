@@ -90,7 +90,7 @@ def main() -> None:
     summary = {
         "task": args.task,
         "controller": args.controller,
-        "physics": env.physics,
+        "physics": env.backend,
         "privileged": args.privileged,
         "env_steps": rows[-1]["env_steps"],
         "wall_s": round(time.perf_counter() - t0, 1),

@@ -193,7 +193,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "gpu": dict(num_envs=4096, unroll=32, total_steps=30_000_000, iters_per_chunk=10, eval_episodes=1024,
                 adapt_steps=10_000_000,
                 ppo=dict(num_minibatches=8, num_epochs=4)),
-    # A 2-core CPU: REFORMA finishes in about 13 min, PPO in about 4, and both hover (BENCHMARKS.md).
+    # A 2-core CPU: REFORMA finishes in about 11 min, PPO in about 3, and both hover (BENCHMARKS.md).
     "cpu": dict(num_envs=256, unroll=32, total_steps=8_000_000, iters_per_chunk=10, eval_episodes=256,
                 adapt_steps=1_000_000, score_episodes=16,
                 ppo=dict(num_minibatches=4, num_epochs=4)),
@@ -235,6 +235,10 @@ def parse_value(text: str) -> Any:
     return text
 
 
+# SimConfig fields that a TrainConfig holds itself: `task.physics` / `task.controller` set those, not an override
+_RUN_SIM_FIELDS = ("physics", "controller")
+
+
 def build_config(preset: str, overrides: dict[str, Any], env_shards: int = 1) -> TrainConfig:
     """Preset + overrides → validated TrainConfig. Override keys: TrainConfig fields, PPO fields
     (`lr`, `ppo.lr`), or task fields (`task.ctrl_hz`, `task.episode_s`, ...), with `-` for `_` alike (`num-envs` is
@@ -255,6 +259,8 @@ def build_config(preset: str, overrides: dict[str, Any], env_shards: int = 1) ->
             if k not in PPO_FIELDS:
                 raise ValueError(f"unknown PPO option {key!r}; valid: {', '.join(PPO_FIELDS)}")
             where = "ppo"
+        elif k.startswith("task.") and k[5:] in _RUN_SIM_FIELDS:
+            k, where = k[5:], "top"  # the run's own fields (`--physics`, `--controller`): one place for each
         elif k.startswith("task."):
             k, where = k[5:], "task"  # checked against the task's own fields by tasks.task_config
         elif k in top:

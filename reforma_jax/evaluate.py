@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from reforma_jax import checkpoint, methods, prng, rundir, tasks, xla_cache
-from reforma_jax.config import ALPHA_TRAIN, TrainConfig, auto_preset
+from reforma_jax.config import ALPHA_TRAIN, TrainConfig, resolve_preset
 from reforma_jax.policy import Policy, act_fn, fingerprint, load_policy
 from reforma_jax.rl import attack, rollout
 from reforma_jax.rl.attack import AttackBudget, alpha_key
@@ -295,7 +295,7 @@ def evaluate_runs(run_dirs: list[str | Path], *, episodes: int = 1024, seed: int
     if len(task_names) > 1 or len(controllers) > 1 or len(physics) > 1:
         raise ValueError(f"runs of different tasks/controllers/physics cannot share a table: tasks "
                          f"{sorted(task_names)}, controllers {sorted(controllers)}, physics {sorted(physics)} (pass "
-                         "--task to evaluate all on one task)")
+                         "--task to evaluate all on one task; runs of one controller and one physics per table)")
     conds = learned_conditions(alpha_train, literal) if learned else []
     learned_main = [n for n, _ in conds[:len(LEARNED_MULTIPLES)]]
     out: dict[str, Any] = {"task": task_names.pop(), "controller": controllers.pop(), "physics": physics.pop(),
@@ -379,9 +379,7 @@ def preset_settings(name: str) -> tuple[AttackBudget, int]:
     `attack.CONVERGED_BUDGET` and 1024 episodes; cpu: minutes for one run on 2 cores; tiny: smoke tests)."""
     from reforma_jax import reproduce  # which imports this module
 
-    if name not in reproduce.PRESETS:
-        raise ValueError(f"unknown preset {name!r}; valid: auto, {', '.join(reproduce.PRESETS)}")
-    p = reproduce.PRESETS[name]
+    p = reproduce.PRESETS[resolve_preset(name)]
     return p.budget, p.episodes
 
 
@@ -471,7 +469,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _budget(args: argparse.Namespace) -> tuple[str, AttackBudget, int]:
     """(preset, attack budget, episodes) of the command line: the preset's, with the --adv-* and --episodes given."""
-    preset = auto_preset() if args.preset == "auto" else args.preset
+    preset = resolve_preset(args.preset)
     budget, episodes = preset_settings(preset)
     given = {"seeds": args.adv_seeds, "envs": args.adv_envs, "rounds": args.adv_rounds,
              "select_episodes": args.adv_select_episodes}

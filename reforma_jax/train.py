@@ -39,7 +39,7 @@ from reforma_jax import callbacks as cb
 from reforma_jax import checkpoint, methods, prng, rundir, runlog, tasks, xla_cache
 from reforma_jax import policy as pol
 from reforma_jax import sharding as shd
-from reforma_jax.config import PRESETS, TrainConfig, auto_preset, build_config, parse_value
+from reforma_jax.config import PRESETS, TrainConfig, build_config, parse_value, resolve_preset
 from reforma_jax.rl import herd, networks, ppo, rma, rollout
 from reforma_jax.runlog import versions
 from reforma_jax.sim.params import PRIV_DIM
@@ -655,7 +655,7 @@ def main(argv: list[str] | None = None) -> int:
             saved.update({k: v for k, v in overrides.items() if k in ("total_steps", "adapt_steps")})
             cfg = TrainConfig.from_dict(saved)
         else:
-            preset = auto_preset() if args.preset == "auto" else args.preset
+            preset = resolve_preset(args.preset)
             env_shards = shd.mesh_shape(int(overrides.get("seeds", 1)), shd.global_devices(args.devices))[1]
             cfg = build_config(preset, {"method": methods.DEFAULT, **overrides}, env_shards=env_shards)
             run_dir = Path(args.out or f"runs/{cfg.task}-{cfg.method}-{time.strftime('%Y%m%d-%H%M%S')}")

@@ -207,3 +207,14 @@ def test_a_kept_program_is_keyed_by_the_simulator_version(monkeypatch):
     monkeypatch.setattr(xla_cache, "SIM_VERSION", SIM_VERSION + 1)
     f = xla_cache.compile_program(lambda v: v * 2, (x,), key={"run": 1}, name=tag)
     assert len(list(folder.glob(f"{tag}-*.jaxexport"))) == 2 and np.array_equal(f(x), x * 2)
+
+
+def test_task_physics_and_controller_set_the_run_s_own_fields():
+    """`--set task.physics=mjx` is the run's `physics` (as `--physics mjx`), not a second value beside it."""
+    cfg = build_config("tiny", {"task.physics": "mjx", "task.controller": "cascade"})
+    assert (cfg.physics, cfg.controller) == ("mjx", "cascade")
+    assert (cfg.task_config().sim.physics, cfg.task_config().sim.controller) == ("mjx", "cascade")
+    with pytest.raises(ValueError, match="both set physics"):
+        build_config("tiny", {"task.physics": "mjx", "physics": "rigid"})
+    with pytest.raises(ValueError, match="unknown physics 'bullet'; valid: rigid, mjx"):
+        build_config("tiny", {"physics": "bullet"})

@@ -124,7 +124,9 @@ def test_tiny_hover_run_learns(tmp_path):
     untrained policy of each seed after 0.8M env steps was 0.056–0.126 (mean 0.090, sd 0.026), and 0.038–0.169 over
     every evaluation from 0.6M to 1.6M steps. The run is chaotic: XLA:CPU code generation differs from host to host,
     so a host acts like another seed. The test asserts a mean gain over 2 seeds above 0.03 (2.3 sd of one seed,
-    3.3 sd of a 2-seed mean, below the mean gain) and that each seed gains. The subprocess compiles with XLA's
+    3.3 sd of a 2-seed mean, below the mean gain) and that each seed gains. That study flew `physics="mjx"`; under
+    the closed form (the default since simulator version 2) one run of this test gave gains of 0.097 and 0.056
+    (untrained 0.674 / 0.670, 2026-12-25): within the study's range, not a new study. The subprocess compiles with XLA's
     default optimization: this test is mostly run time, and conftest turns LLVM's expensive passes off for the
     compile-bound rest of the suite."""
     sets = {"unroll": "16", "iters_per_chunk": "49", "eval_episodes": "64", "checkpoint_every": "100", "lr": "1e-3",

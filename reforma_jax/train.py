@@ -22,6 +22,7 @@ the host loop around it only logs, evaluates and checkpoints (one device→host 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import functools
 import math
 import sys
@@ -44,6 +45,7 @@ from reforma_jax.rl import herd, networks, ppo, rma, rollout
 from reforma_jax.runlog import versions
 from reforma_jax.sim.params import PRIV_DIM
 from reforma_jax.sim.quadrotor import PHYSICS, SIM_VERSION
+from reforma_jax.stats import sample_std
 from reforma_jax.tasks import history
 from reforma_jax.treeutil import index, stack
 
@@ -129,15 +131,19 @@ def _make_train(cfg: TrainConfig, mesh: Any) -> Trainer:
                                                        k_roll, cfg.unroll,
                                                        None if attackers is None else attackers.params)
         env_state, tr = shd.constrain(mesh, env_state), shd.constrain(mesh, tr, axis=1)  # [N], [T, N]
-        # Protagonist: one PPO update on the pooled data of the k attacked groups (gradient of eq. 3's mean).
-        learner, m = ppo.update(carry.learner, tr, k_upd, cfg.ppo, minibatches)
+        # Protagonist: one PPO update on the pooled data of the k attacked groups (gradient of eq. 3's mean); each
+        # attacking adversary: its own PPO update on its own group's data (reward −r). The updates are independent,
+        # so they run as one sequence of Adam steps (`ppo.update_jointly`: the same numbers as one after the other).
+        jobs = [ppo.UpdateJob(carry.learner, tr, k_upd, cfg.ppo, minibatches)]
+        if cfg.has_herd:
+            tr_adv = shd.constrain(mesh, tr_adv, axis=2)  # [k, T, N/k]: each group over the env devices
+            jobs.append(ppo.UpdateJob(attackers, tr_adv, jax.random.split(k_adv, k), adv_cfg, minibatches, herd=True))
+        (learner, m), *adv = ppo.update_jointly(jobs)
         m.update(_episode_metrics(stats))
         m["reward"] = jnp.mean(tr.reward)
         carry = carry.replace(learner=learner, env_state=env_state, key=key, iteration=carry.iteration + 1)
-        if cfg.has_herd:  # each attacking adversary takes its own PPO update on its own group's data (reward −r)
-            tr_adv = shd.constrain(mesh, tr_adv, axis=2)  # [k, T, N/k]: each group over the env devices
-            attackers, m_adv = jax.vmap(lambda a, t, kk: ppo.update(a, t, kk, adv_cfg, minibatches))(
-                attackers, tr_adv, jax.random.split(k_adv, k))
+        if cfg.has_herd:
+            (attackers, m_adv), = adv
             carry = carry.replace(herd=herd.scatter(carry.herd, carry.worst, attackers))
             m.update({f"adv_{n}": jnp.mean(m_adv[n]) for n in ("policy_loss", "value_loss", "entropy", "approx_kl")})
         return carry, m
@@ -256,6 +262,9 @@ def _mean(x: np.ndarray) -> float:
 
 
 # --- the host loop --------------------------------------------------------------------------------------------
+_BACKGROUND = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="compile")
+
+
 def _compiled(program: Trainer, carry: Any, eval_keys: jax.Array | None = None) -> tuple[Any, Any, float]:
     """The seeds-vmapped chunk and evaluation compiled for this carry's shapes (once per program and shapes: a resume
     or a `precompile`d run in the same process neither retraces nor recompiles), and the compile seconds. The
@@ -274,12 +283,18 @@ def _compiled(program: Trainer, carry: Any, eval_keys: jax.Array | None = None) 
             return jax.lax.with_sharding_constraint(c, shardings), m
 
         what = {"config": program.cfg.to_dict(), "mesh": dict(program.mesh.shape)}
-        compiled = xla_cache.compile_program(chunk, (carry,), key=what, donate_argnums=(0,), name="chunk")
         evaluate = jax.vmap(program.evaluate, spmd_axis_name=shd.SEEDS)  # each seed its own episodes [S, N, 2]
         if eval_keys is None:
-            evaluate = jax.jit(evaluate)
-        else:
-            evaluate = xla_cache.compile_program(evaluate, (carry, eval_keys), key=what, name="evaluate")
+            evaluate, pending = jax.jit(evaluate), None
+        elif jax.process_count() > 1 or jax.default_backend() == "cpu":  # see below
+            evaluate, pending = xla_cache.compile_program(evaluate, (carry, eval_keys), key=what, name="evaluate"), None
+        else:  # beside the chunk: XLA compiles outside the GIL, so a cold start waits for the longer one only (not
+            # on a CPU, whose compiles already use every core; nor with several processes, which compile in step)
+            pending = _BACKGROUND.submit(xla_cache.compile_program, evaluate, (carry, eval_keys), key=what,
+                                         name="evaluate")
+        compiled = xla_cache.compile_program(chunk, (carry,), key=what, donate_argnums=(0,), name="chunk")
+        if pending is not None:
+            evaluate = pending.result()
         program.compiled[key] = (compiled, evaluate)
     return (*program.compiled[key], time.perf_counter() - t0)
 
@@ -529,7 +544,7 @@ def run(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, progress
     per_seed = np.asarray(final["return_per_seed"])
     first_phase = "phase1" if "phase1" in summary else "phase2"
     summary.update({
-        "normalized_return_mean": float(per_seed.mean()), "normalized_return_std": float(per_seed.std()),
+        "normalized_return_mean": float(per_seed.mean()), "normalized_return_std": sample_std(per_seed),
         "normalized_return_per_seed": per_seed.tolist(), "deployed": deployed,
         # phase 1's protagonist steps (from its last checkpoint when an earlier process finished phase 1)
         "env_steps_per_seed": summary["phase1"]["env_steps_per_seed"] if "phase1" in summary
@@ -682,8 +697,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     status = "interrupted, checkpoint saved; resume with --resume " + str(run_dir) if s["interrupted"] else "done"
-    say(f"{cfg.task}/{cfg.method}: normalized return {s['normalized_return_mean']:.3f} ± "
-          f"{s['normalized_return_std']:.3f} ({cfg.seeds} seed(s), {cfg.eval_episodes} deterministic episodes); "
+    spread = f" ± {s['normalized_return_std']:.3f} (sample std)" if cfg.seeds > 1 else ""
+    say(f"{cfg.task}/{cfg.method}: normalized return {s['normalized_return_mean']:.3f}{spread} "
+          f"({cfg.seeds} seed(s), {cfg.eval_episodes} deterministic episodes); "
           f"wall {s['wall_s']:.1f} s (compile {s['compile_s']:.1f} s), {s['env_steps_per_s']:.3g} env steps/s; "
           f"{status}")
     return 130 if s["interrupted"] else 0

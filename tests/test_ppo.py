@@ -319,3 +319,27 @@ def test_update_rejects_indivisible_minibatches():
     ts, tr = jax.tree.map(lambda x: x[0], herd), jax.tree.map(lambda x: x[0], trs)
     with pytest.raises(ValueError, match="num_minibatches"):
         ppo.update(ts, tr, jax.random.key(2), ppo.PPOConfig(num_minibatches=3, **TINY))  # 32 % 3 != 0
+
+
+def test_joint_update_equals_updates_one_after_the_other():
+    """A protagonist and a herd updated as one sequence of Adam steps (`update_jointly`, what training runs) compute
+    what their own updates compute: the protagonist as `update` alone, the herd as vmapped `update`."""
+    herd, trs = _random_learners(jax.random.key(4))
+    solo, solo_tr = jax.tree.map(lambda x: x[0], herd), jax.tree.map(lambda x: x[0], trs)
+    k_solo, k_herd = jax.random.key(5), jax.random.split(jax.random.key(6), 2)
+
+    @jax.jit
+    def joint(solo, solo_tr, herd, trs):
+        return ppo.update_jointly([ppo.UpdateJob(solo, solo_tr, k_solo, UPD_CFG),
+                                   ppo.UpdateJob(herd, trs, k_herd, UPD_CFG, herd=True)])
+
+    (solo_new, solo_m), (herd_new, herd_m) = joint(solo, solo_tr, herd, trs)
+    want_solo = _update(solo, solo_tr, k_solo, UPD_CFG)
+    want_herd = jax.jit(jax.vmap(ppo.update, in_axes=(0, 0, 0, None)))(herd, trs, k_herd, UPD_CFG)
+    same = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)  # noqa: E731
+    jax.tree.map(same, (solo_new, solo_m), want_solo)
+    jax.tree.map(same, (herd_new, herd_m), want_herd)
+    assert herd_m["value_loss"].shape == (2,) and int(solo_new.step) == 1
+    with pytest.raises(ValueError, match="same .num_epochs, num_minibatches."):
+        ppo.update_jointly([ppo.UpdateJob(solo, solo_tr, k_solo, UPD_CFG),
+                            ppo.UpdateJob(solo, solo_tr, k_solo, UPD_CFG.replace(num_epochs=1))])

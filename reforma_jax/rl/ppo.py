@@ -7,8 +7,9 @@ Environment-agnostic: a rollout (written elsewhere) fills a `Transition` of [T, 
 See: https://arxiv.org/abs/1707.06347 (PPO), https://arxiv.org/abs/1506.02438 (GAE).
 """
 
-from collections.abc import Callable
-from typing import Any
+import functools
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -200,6 +201,107 @@ def init_train_state(key: jax.Array, obs_dim: int, priv_dim: int, act_dim: int, 
 init_train_state_jit = jax.jit(init_train_state, static_argnums=(1, 2, 3, 4, 5))
 
 
+class UpdateJob(NamedTuple):
+    """One learner's PPO update for `update_jointly`: its state, rollout [T, B, ...], PRNG key and hyperparameters.
+    `herd=True`: every leaf of `state`, `transitions` and `key` has a leading axis [k] (k learners, vmapped)."""
+
+    state: TrainState
+    transitions: Transition
+    key: jax.Array
+    cfg: PPOConfig
+    constrain: Callable[[Any], Any] | None = None
+    herd: bool = False
+
+
+def _begin(train_state: TrainState, transitions: Transition, cfg: PPOConfig) -> tuple[ACParams, Batch, jax.Array]:
+    """The update's fixed inputs: params with the rollout's obs in the normalizer, the flat batch [T·B, ...] with
+    GAE advantages and returns, and the explained variance of the rollout values w.r.t. those returns."""
+    if transitions.reward.ndim != 2:
+        raise ValueError(f"transitions must be [T, B, ...]; got reward shape {transitions.reward.shape}")
+    num_samples = transitions.reward.shape[0] * transitions.reward.shape[1]
+    if num_samples % cfg.num_minibatches != 0:
+        raise ValueError(f"T * B = {num_samples} is not divisible by num_minibatches = {cfg.num_minibatches}")
+    params = networks.update_obs_norm(train_state.params, transitions.obs)
+    advantages, returns = gae(transitions.reward * cfg.reward_scale, transitions.value,
+                              transitions.next_value, transitions.terminated, transitions.done,
+                              cfg.gamma, cfg.gae_lambda)
+    flat = lambda x: x.reshape((num_samples,) + x.shape[2:])  # noqa: E731
+    batch = Batch(obs=flat(transitions.obs), priv=flat(transitions.priv),
+                  raw_action=flat(transitions.raw_action), log_prob=flat(transitions.log_prob),
+                  advantages=flat(advantages), returns=flat(returns),
+                  side=None if transitions.side is None else flat(transitions.side))
+    explained = 1.0 - jnp.var(returns - transitions.value) / (jnp.var(returns) + 1e-8)
+    return params, batch, explained
+
+
+def _minibatches(batch: Batch, key: jax.Array, cfg: PPOConfig, constrain: Callable[[Any], Any] | None) -> Batch:
+    """One epoch's shuffled minibatches [num_minibatches, mb_size, ...] of `batch` [N, ...]."""
+    n = batch.log_prob.shape[0]
+    perm = jax.random.permutation(key, n)
+    minibatches = jax.tree.map(lambda x: x[perm].reshape((cfg.num_minibatches, n // cfg.num_minibatches)
+                                                         + x.shape[1:]), batch)
+    if constrain is not None:  # each device gathers its share of every minibatch: data-parallel SGD steps
+        minibatches = constrain(minibatches)
+    return minibatches
+
+
+def _sgd_step(params: ACParams, carry: tuple, mb: Batch, cfg: PPOConfig) -> tuple[tuple, Metrics]:
+    """One Adam step of (trainable, opt_state) `carry` on minibatch `mb` [mb_size, ...]."""
+    trainable, opt_state = carry
+
+    def loss_fn(tr: dict) -> tuple[jax.Array, Metrics]:
+        return ppo_loss(params.replace(**tr), mb, cfg)
+
+    (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable)
+    updates, opt_state = make_optimizer(cfg).update(grads, opt_state, trainable)
+    trainable = optax.apply_updates(trainable, updates)
+    grad_norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+    return (trainable, opt_state), {**metrics, "grad_norm": grad_norm}
+
+
+def update_jointly(jobs: Sequence[UpdateJob]) -> list[tuple[TrainState, Metrics]]:
+    """Several independent PPO updates (`update` each) as one sequence of num_epochs × num_minibatches steps: step i
+    of every job runs in the same loop iteration. A protagonist and its herd of adversaries thus take E·M sequential
+    Adam steps per iteration instead of 2·E·M; at the GPU preset's sizes each step is short and its cost mostly the
+    wait between launches, which the jobs now share. Every job computes exactly what `update` computes alone (the
+    same keys, permutations and steps); all must have the same num_epochs and num_minibatches.
+
+    Returns one (new train state, metrics) per job, as `update` returns them (a herd job's leaves [k, ...])."""
+    if not jobs:
+        return []
+    shape = {(j.cfg.num_epochs, j.cfg.num_minibatches) for j in jobs}
+    if len(shape) > 1:
+        raise ValueError(f"update_jointly: every job needs the same (num_epochs, num_minibatches); got {sorted(shape)}")
+    (epochs, num_mb), = shape
+
+    def lift(job: UpdateJob, fn: Callable[..., Any]) -> Callable[..., Any]:
+        return jax.vmap(fn) if job.herd else fn
+
+    begun = [lift(j, functools.partial(_begin, cfg=j.cfg))(j.state, j.transitions) for j in jobs]
+    epoch_keys = [lift(j, lambda k, e=epochs: jax.random.split(k, e))(j.key) for j in jobs]  # [(k,) E, 2]
+
+    def epoch(carry: tuple, e: jax.Array) -> tuple[tuple, tuple]:
+        mbs = [lift(j, lambda b, ks, j=j: _minibatches(b, ks[e], j.cfg, j.constrain))(batch, keys)
+               for j, (_, batch, _), keys in zip(jobs, begun, epoch_keys, strict=True)]
+
+        def step(carry: tuple, i: jax.Array) -> tuple[tuple, tuple]:
+            out = [lift(j, lambda p, c, mb, j=j: _sgd_step(p, c, jax.tree.map(lambda x: x[i], mb), j.cfg))(
+                params, c, mb) for j, (params, _, _), c, mb in zip(jobs, begun, carry, mbs, strict=True)]
+            return tuple(o[0] for o in out), tuple(o[1] for o in out)
+
+        return jax.lax.scan(step, carry, jnp.arange(num_mb))
+
+    start = tuple((_trainable(params), j.state.opt_state) for j, (params, _, _) in zip(jobs, begun, strict=True))
+    carry, metrics = jax.lax.scan(epoch, start, jnp.arange(epochs))
+    results = []
+    for j, (params, _, explained), (trainable, opt_state), m in zip(jobs, begun, carry, metrics, strict=True):
+        m = jax.tree.map(lambda x: jnp.mean(x, axis=(0, 1)), m)  # over epochs and minibatches, [k] for a herd
+        m["explained_variance"] = explained
+        results.append((TrainState(params=params.replace(**trainable), opt_state=opt_state,
+                                   step=j.state.step + 1), m))
+    return results
+
+
 def update(train_state: TrainState, transitions: Transition, key: jax.Array,
            cfg: PPOConfig, constrain: Callable[[Any], Any] | None = None) -> tuple[TrainState, Metrics]:
     """One PPO update: num_epochs x num_minibatches Adam steps on a rollout.
@@ -209,7 +311,7 @@ def update(train_state: TrainState, transitions: Transition, key: jax.Array,
     first importance ratios are slightly off 1, by an amount that shrinks as the count grows).
 
     Args:
-      train_state: learner state (unstacked; vmap over a leading axis for a herd).
+      train_state: learner state (unstacked; vmap over a leading axis for a herd, or `update_jointly`).
       transitions: [T, B, ...] rollout, see `Transition`.
       key: PRNG key for the minibatch permutations.
       cfg: hyperparameters (static).
@@ -220,47 +322,4 @@ def update(train_state: TrainState, transitions: Transition, key: jax.Array,
       the new train state and metrics averaged over all minibatch steps (`ppo_loss` metrics plus
       grad_norm, pre-clip) and explained_variance of the rollout values w.r.t. the returns.
     """
-    if transitions.reward.ndim != 2:
-        raise ValueError(f"transitions must be [T, B, ...]; got reward shape {transitions.reward.shape}")
-    num_samples = transitions.reward.shape[0] * transitions.reward.shape[1]
-    if num_samples % cfg.num_minibatches != 0:
-        raise ValueError(f"T * B = {num_samples} is not divisible by num_minibatches = {cfg.num_minibatches}")
-    mb_size = num_samples // cfg.num_minibatches
-    optimizer = make_optimizer(cfg)
-
-    params = networks.update_obs_norm(train_state.params, transitions.obs)
-    advantages, returns = gae(transitions.reward * cfg.reward_scale, transitions.value,
-                              transitions.next_value, transitions.terminated, transitions.done,
-                              cfg.gamma, cfg.gae_lambda)
-    flat = lambda x: x.reshape((num_samples,) + x.shape[2:])  # noqa: E731
-    batch = Batch(obs=flat(transitions.obs), priv=flat(transitions.priv),
-                  raw_action=flat(transitions.raw_action), log_prob=flat(transitions.log_prob),
-                  advantages=flat(advantages), returns=flat(returns),
-                  side=None if transitions.side is None else flat(transitions.side))
-
-    def loss_fn(trainable: dict, mb: Batch) -> tuple[jax.Array, Metrics]:
-        return ppo_loss(params.replace(**trainable), mb, cfg)
-
-    def sgd_step(carry: tuple, mb: Batch) -> tuple[tuple, Metrics]:
-        trainable, opt_state = carry
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable, mb)
-        updates, opt_state = optimizer.update(grads, opt_state, trainable)
-        trainable = optax.apply_updates(trainable, updates)
-        grad_norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
-        return (trainable, opt_state), {**metrics, "grad_norm": grad_norm}
-
-    def epoch(carry: tuple, epoch_key: jax.Array) -> tuple[tuple, Metrics]:
-        perm = jax.random.permutation(epoch_key, num_samples)
-        minibatches = jax.tree.map(
-            lambda x: x[perm].reshape((cfg.num_minibatches, mb_size) + x.shape[1:]), batch)
-        if constrain is not None:  # each device gathers its share of every minibatch: data-parallel SGD steps
-            minibatches = constrain(minibatches)
-        return jax.lax.scan(sgd_step, carry, minibatches)
-
-    (trainable, opt_state), metrics = jax.lax.scan(
-        epoch, (_trainable(params), train_state.opt_state), jax.random.split(key, cfg.num_epochs))
-    metrics = jax.tree.map(jnp.mean, metrics)
-    metrics["explained_variance"] = 1.0 - jnp.var(returns - transitions.value) / (jnp.var(returns) + 1e-8)
-
-    new_state = TrainState(params=params.replace(**trainable), opt_state=opt_state, step=train_state.step + 1)
-    return new_state, metrics
+    return update_jointly([UpdateJob(train_state, transitions, key, cfg, constrain)])[0]

@@ -1,0 +1,141 @@
+"""One training iteration's parts, each timed alone at a preset's shapes: the rollout, the protagonist's PPO update,
+the herd's (the k attackers'), both updates one after the other and both as one sequence of Adam steps
+(`ppo.update_jointly`, what `train` runs), and the herd's re-scoring (once every `score_every` iterations).
+
+Each part is its own compiled program over the seeds (vmapped, as in `train`), fed the data of one real rollout of a
+fresh run, and timed as the median of --repeats calls after a warm-up (the device synchronized around each call).
+The two update orders compute the same numbers (tests/test_ppo.py), so their ratio is what fusing saves.
+
+    PYTHONUNBUFFERED=1 python experiments/profile_iteration.py [--preset gpu] [--seeds 1,10] [--methods ppo,rolah]
+    python experiments/profile_iteration.py --preset tiny --seeds 1 --methods rolah --repeats 2   # CPU smoke run
+
+Writes `profile_iteration.json` under --out and prints a markdown table (ms per iteration, all seeds together).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import re
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from reforma_jax import methods
+from reforma_jax.config import build_config, parse_value
+from reforma_jax.rl import herd, networks, ppo, rollout
+from reforma_jax.runlog import versions, write_json
+from reforma_jax.train import make_train, seed_keys_for
+
+
+def timed(fn: Any, *args: Any, repeats: int) -> dict[str, float]:
+    """Compile seconds of `fn` (jitted) on `args`, then the median and spread of `repeats` synchronized calls (ms)."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    hlo = compiled.as_text()  # the optimized program: its size and loops show whether XLA unrolled a scan
+    jax.block_until_ready(compiled(*args))  # warm-up
+    ms = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        ms.append(1e3 * (time.perf_counter() - t0))
+    return {"compile_s": compile_s, "ms": statistics.median(ms), "ms_min": min(ms), "ms_max": max(ms),
+            "hlo_chars": len(hlo), "while_loops": len(re.findall(r"\swhile\(", hlo))}
+
+
+def parts(cfg: Any, repeats: int) -> dict[str, dict[str, float]]:
+    """Each part of one iteration of `cfg`'s phase 1, timed over its seeds."""
+    trainer = make_train(cfg)
+    env, k = trainer.env, cfg.worst_k
+    carry = trainer.init_seeds(seed_keys_for(cfg))
+
+    def collect(c: Any) -> Any:
+        attackers = herd.gather(c.herd, c.worst) if cfg.has_herd else None
+        return rollout.collect(env, c.learner.params, c.env_state, c.key, cfg.unroll,
+                               None if attackers is None else attackers.params)
+
+    out = {"rollout": timed(jax.vmap(collect), carry, repeats=repeats)}
+    _, tr, tr_adv, _ = jax.jit(jax.vmap(collect))(carry)
+    solo = functools.partial(ppo.update, cfg=cfg.ppo)
+    out["update protagonist"] = timed(jax.vmap(lambda c, t: solo(c.learner, t, c.key)), carry, tr, repeats=repeats)
+    if not cfg.has_herd:
+        return out
+
+    def herd_alone(c: Any, ta: Any) -> Any:
+        return jax.vmap(solo)(herd.gather(c.herd, c.worst), ta, jax.random.split(c.key, k))
+
+    def in_turn(c: Any, t: Any, ta: Any) -> Any:
+        return solo(c.learner, t, c.key), herd_alone(c, ta)
+
+    def jointly(c: Any, t: Any, ta: Any) -> Any:
+        return ppo.update_jointly([ppo.UpdateJob(c.learner, t, c.key, cfg.ppo),
+                                   ppo.UpdateJob(herd.gather(c.herd, c.worst), ta, jax.random.split(c.key, k),
+                                                 cfg.ppo, herd=True)])
+
+    def score(c: Any) -> Any:
+        keys = jax.random.split(c.key, cfg.score_episodes)
+        act = rollout.training_act(c.learner.params)
+        return jax.vmap(lambda p: rollout.episode_returns(
+            env, act, keys, adversary=functools.partial(networks.deterministic_action, p)))(c.herd.params)
+
+    out["update herd"] = timed(jax.vmap(herd_alone), carry, tr_adv, repeats=repeats)
+    out["updates in turn"] = timed(jax.vmap(in_turn), carry, tr, tr_adv, repeats=repeats)
+    out["updates jointly"] = timed(jax.vmap(jointly), carry, tr, tr_adv, repeats=repeats)
+    s = timed(jax.vmap(score), carry, repeats=repeats)
+    out[f"score (every {cfg.score_every} iterations), per iteration"] = {**s, "ms": s["ms"] / cfg.score_every,
+                                                                       "ms_min": s["ms_min"] / cfg.score_every,
+                                                                       "ms_max": s["ms_max"] / cfg.score_every}
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", default="gpu", help="training preset (gpu, cpu, tiny)")
+    ap.add_argument("--seeds", default="1,10", help="vmapped seeds, comma-separated: one profile each")
+    ap.add_argument("--methods", default="ppo,rolah", help="the methods to profile, comma-separated")
+    ap.add_argument("--task", default="hover", help="the task")
+    ap.add_argument("--repeats", type=int, default=20, help="timed calls per part (the median is reported)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override")
+    ap.add_argument("--out", default=os.environ.get("OUT", "profile_out"),
+                    help="folder of profile_iteration.json (default: $OUT or profile_out)")
+    args = ap.parse_args(argv)
+    bad = [kv for kv in args.set if "=" not in kv]
+    if bad:
+        ap.error(f"--set takes KEY=VALUE, got {bad[0]!r}")
+    if args.repeats < 1:
+        ap.error(f"--repeats must be >= 1, got {args.repeats}")
+    extra = {k: parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
+    names = [m.strip() for m in args.methods.split(",") if m.strip()]
+    for m in names:
+        methods.get(m)  # an unknown method is a clear error before anything compiles
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    res: dict[str, Any] = {"artifact": "profile_iteration", "versions": versions(), "settings": vars(args),
+                           "profiles": {}}
+    rows = []
+    for m in names:
+        for n in seeds:
+            cfg = build_config(args.preset, {"task": args.task, "method": m, "seeds": n, **extra})
+            prof = parts(cfg, args.repeats)
+            res["profiles"][f"{m}-seeds{n}"] = {"num_envs": cfg.num_envs, "unroll": cfg.unroll,
+                                                "epochs": cfg.ppo.num_epochs, "minibatches": cfg.ppo.num_minibatches,
+                                                "parts": prof}
+            write_json(Path(args.out) / "profile_iteration.json", res)
+            for part, t in prof.items():
+                rows.append([m, str(n), part, f"{t['ms']:.2f}", f"{t['ms_min']:.2f}–{t['ms_max']:.2f}",
+                             f"{t['compile_s']:.1f}", f"{t['hlo_chars'] / 1e3:.0f}", str(t["while_loops"])])
+            print(m, n, {p: round(t["ms"], 2) for p, t in prof.items()}, flush=True)
+    print(f"\ndevice: {jax.devices()[0].device_kind}; jax {jax.__version__}; preset {args.preset}, task {args.task}")
+    header = ["method", "seeds", "part", "ms (median)", "range", "compile s", "HLO kchars", "loops"]
+    print("\n".join("| " + " | ".join(r) + " |" for r in [header, ["---"] * len(header), *rows]))
+    print(json.dumps({k: {p: round(t["ms"], 3) for p, t in v["parts"].items()} for k, v in res["profiles"].items()}))
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -45,6 +45,7 @@ from reforma_jax.rl import attack, rollout
 from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.runlog import check_writable, write_json
 from reforma_jax.sim.quadrotor import SIM_VERSION
+from reforma_jax.stats import sample_std
 from reforma_jax.store import Store, default_root
 from reforma_jax.tasks.oracle import episode_oracle
 from reforma_jax.treeutil import index, stack
@@ -119,7 +120,7 @@ def oracle_relative(summary: dict[str, Any], r_star: float) -> dict[str, Any]:
     """`summarize`'s result with every per-seed value divided by the mean R* of the same episodes."""
     def scale(entry: dict[str, Any]) -> dict[str, Any]:
         v = np.asarray(entry["per_seed"]) / r_star
-        return {**entry, "per_seed": v.tolist(), "mean": float(v.mean()), "std": float(v.std())}
+        return {**entry, "per_seed": v.tolist(), "mean": float(v.mean()), "std": sample_std(v)}
 
     return {"conditions": {k: scale(e) for k, e in summary["conditions"].items()},
             "categories": {k: scale(e) for k, e in summary["categories"].items()}}
@@ -265,7 +266,7 @@ def summarize(per_cond: dict[str, list[float]], learned_main: list[str]) -> dict
     """Per condition mean ± std across seeds; categories noise / random / learned (the α_train multiples) and the
     overall average (no disturbance + the three categories' nine conditions), each mean ± std across seeds."""
     conds = {k: v for k, v in per_cond.items() if not k.endswith(":per_adversary")}
-    table = {k: {"per_seed": v, "mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in conds.items()}
+    table = {k: {"per_seed": v, "mean": float(np.mean(v)), "std": sample_std(v)} for k, v in conds.items()}
     cats = dict(CATEGORIES, learned=tuple(learned_main))
     summary: dict[str, Any] = {}
     members: list[str] = ["none"] if "none" in conds else []
@@ -273,12 +274,12 @@ def summarize(per_cond: dict[str, list[float]], learned_main: list[str]) -> dict
         names = [n for n in names if n in conds]
         if names:
             per_seed = np.mean([conds[n] for n in names], axis=0)
-            summary[cat] = {"per_seed": per_seed.tolist(), "mean": float(per_seed.mean()), "std": float(per_seed.std())}
+            summary[cat] = {"per_seed": per_seed.tolist(), "mean": float(per_seed.mean()), "std": sample_std(per_seed)}
             members += names
     if members:
         per_seed = np.mean([conds[n] for n in members], axis=0)
         summary["overall"] = {"per_seed": per_seed.tolist(), "mean": float(per_seed.mean()),
-                              "std": float(per_seed.std()), "conditions": members}
+                              "std": sample_std(per_seed), "conditions": members}
     return {"conditions": table, "categories": summary}
 
 

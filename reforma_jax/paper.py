@@ -12,6 +12,7 @@ import numpy as np
 
 from reforma_jax import evaluate, methods
 from reforma_jax.runlog import write_json
+from reforma_jax.stats import sample_std
 
 # The paper's Tables II and III (conditions named as in reforma_jax.evaluate; learned rows at its literal α).
 ROWS = ("none", "noiseX", "noiseY", "noiseZ", "randomX", "randomY", "randomZ", "learned@0.005", "learned@0.01",
@@ -77,6 +78,32 @@ def significance_md(rows: list[dict[str, Any]]) -> str:
 PRIMARY_METHOD = "reforma"
 PRIMARY_OTHERS = ("ppo", "rarl", "rolah", "rolah-dr")  # REFORMA vs each, on the learned category
 PAIRED = ("reforma", "reforma-n")  # same seeds, same phase-1 program: they differ only in ρ's input
+STD_NOTE = "std: sample, ddof = 1"  # said wherever a table prints a std across seeds or adversaries
+
+
+def with_sample_std(obj: Any) -> Any:
+    """A copy of a result in which every entry holding `per_seed` values [..., seeds] and a `std` has the sample std
+    of those values: a table prints the same std whichever one its producer stored."""
+    if isinstance(obj, dict):
+        out = {k: with_sample_std(v) for k, v in obj.items()}
+        if "per_seed" in obj and "std" in obj:
+            out["std"] = sample_std(obj["per_seed"])
+        return out
+    return [with_sample_std(v) for v in obj] if isinstance(obj, list) else obj
+
+
+def _std(x: float | None) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{x:.3f}"
+
+
+class FamilyIncomplete(ValueError):
+    """A declared family with members missing: its Holm correction is over the declared comparisons, so a table
+    without all of them has no such test (never a smaller family's)."""
+
+    def __init__(self, label: str, missing: list[str]):
+        self.missing = missing
+        super().__init__(f"the primary family of SPEC §8 ({PRIMARY_METHOD} vs each of {', '.join(PRIMARY_OTHERS)}) "
+                         f"on {label} is missing {', '.join(missing)}: Holm runs over the declared family only")
 
 
 def holm(pvalues: list[float]) -> list[float]:
@@ -99,15 +126,17 @@ def _per_seed(run: dict[str, Any], name: str) -> np.ndarray | None:
 
 def _welch_family(runs: list[dict[str, Any]], value: Callable[[dict[str, Any]], np.ndarray | None],
                   label: str) -> list[dict[str, Any]]:
-    """REFORMA vs each of PRIMARY_OTHERS on a per-seed `value`: Welch's t-test, Holm-corrected over those present."""
+    """REFORMA vs each of PRIMARY_OTHERS on a per-seed `value`: Welch's t-test (two-sided), Holm-corrected over the
+    declared family. Raises FamilyIncomplete (a ValueError) naming every member that lacks `value`."""
     from scipy import stats
 
     by = {r["method"]: r for r in runs}
-    x = value(by[PRIMARY_METHOD]) if PRIMARY_METHOD in by else None
-    if x is None:
-        return []
+    missing = [m for m in (PRIMARY_METHOD, *PRIMARY_OTHERS) if m not in by or value(by[m]) is None]
+    if missing:
+        raise FamilyIncomplete(label, missing)
+    x = value(by[PRIMARY_METHOD])
     rows = []
-    for b in (m for m in PRIMARY_OTHERS if m in by and value(by[m]) is not None):
+    for b in PRIMARY_OTHERS:
         y = value(by[b])
         rows.append({"a": PRIMARY_METHOD, "b": b, "category": label, "mean_a": float(x.mean()),
                      "mean_b": float(y.mean()), "diff": float(x.mean() - y.mean()), "seeds": [len(x), len(y)],
@@ -119,7 +148,7 @@ def _welch_family(runs: list[dict[str, Any]], value: Callable[[dict[str, Any]], 
 
 def primary_family(runs: list[dict[str, Any]], category: str = "learned") -> list[dict[str, Any]]:
     """REFORMA vs each of PPO, RARL, ROLAH and ROLAH-DR on `category` (SPEC §8, declared before reading): Welch's
-    t-test across seeds, Holm-corrected over the comparisons present."""
+    t-test across seeds, Holm-corrected over those four. A missing member raises FamilyIncomplete (a ValueError)."""
     return _welch_family(runs, lambda r: _per_seed(r, category), category)
 
 
@@ -130,7 +159,7 @@ def _drop(run: dict[str, Any], category: str) -> np.ndarray | None:
 
 def drop_family(runs: list[dict[str, Any]], category: str = "learned") -> list[dict[str, Any]]:
     """The same family on the drop from the undisturbed return (none − `category`, seed by seed): a method that only
-    keeps a higher nominal return drops as far as the others; a more robust one drops less."""
+    keeps a higher nominal return drops as far as the others; a more robust one drops less. Missing members raise."""
     return _welch_family(runs, lambda r: _drop(r, category), f"none − {category}")
 
 
@@ -149,15 +178,15 @@ def paired_ablation(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         p = float(stats.ttest_rel(x, y).pvalue) if len(x) > 1 and np.ptp(x - y) > 0 else float("nan")
         rows.append({"a": a, "b": b, "category": cat, "mean_a": float(x.mean()), "mean_b": float(y.mean()),
-                     "diff": float((x - y).mean()), "diff_std": float((x - y).std()), "paired_p": p,
+                     "diff": float((x - y).mean()), "diff_std": sample_std(x - y), "paired_p": p,
                      "seeds": len(x)})
     return rows
 
 
 def alpha_drops(runs: list[dict[str, Any]], learned_alphas: dict[str, float]) -> list[dict[str, Any]]:
     """Per method and learned condition: the attacked return, the drop from the undisturbed return of the same
-    seeds (mean ± std across seeds, paired t-test of drop ≠ 0), and the spread across adversary seeds (mean over
-    policy seeds of the std across a seed's fresh adversaries) beside the spread across policy seeds."""
+    seeds (mean ± sample std across seeds, paired t-test of drop ≠ 0), and the spread across adversary seeds (mean
+    over policy seeds of the sample std across a seed's fresh adversaries) beside the spread across policy seeds."""
     from scipy import stats
 
     rows = []
@@ -171,17 +200,29 @@ def alpha_drops(runs: list[dict[str, Any]], learned_alphas: dict[str, float]) ->
             p = float(stats.ttest_rel(none, att).pvalue) if len(drop) > 1 and np.ptp(drop) > 0 else float("nan")
             adv = r.get("per_adversary", {}).get(f"{name}:per_adversary")
             rows.append({"method": r["method"], "condition": name, "alpha": alpha, "attacked": float(att.mean()),
-                         "attacked_std_across_seeds": float(att.std()), "drop": float(drop.mean()),
-                         "drop_std": float(drop.std()), "drop_p": p,
-                         "adversary_spread": None if adv is None else float(np.mean([np.std(a) for a in adv]))})
+                         "attacked_std_across_seeds": sample_std(att), "drop": float(drop.mean()),
+                         "drop_std": sample_std(drop), "drop_p": p,
+                         "adversary_spread": None if adv is None else float(np.mean([sample_std(a) for a in adv]))})
     return rows
 
 
+FAMILIES = {"primary": (primary_family, "learned"), "nominal": (primary_family, "none"),
+            "drop": (drop_family, "learned")}  # the declared family on the attacked, undisturbed return and the drop
+
+
 def statistics(res: dict[str, Any]) -> dict[str, Any]:
-    """Every test of a Tables II–III result: the primary family, the paired ablation, per-α drops, every pair."""
-    st = {"primary": primary_family(res["runs"]), "nominal": primary_family(res["runs"], "none"),
-          "drop": drop_family(res["runs"]), "paired": paired_ablation(res["runs"]),
-          "alpha_drops": alpha_drops(res["runs"], res["learned_alphas"]), "pairs": significance(res["runs"])}
+    """Every test of a Tables II–III result: the primary family (and the same family on the undisturbed return and
+    on the drop), the paired ablation, per-α drops, every pair. A family with members missing is not tested: its key
+    is None and `family_missing` names them (a table of fewer methods still gets its other tests)."""
+    st: dict[str, Any] = {"family_missing": {}}
+    for key, (family, category) in FAMILIES.items():
+        try:
+            st[key] = family(res["runs"], category)
+        except FamilyIncomplete as e:
+            st[key] = None
+            st["family_missing"][key] = e.missing
+    st |= {"paired": paired_ablation(res["runs"]), "alpha_drops": alpha_drops(res["runs"], res["learned_alphas"]),
+           "pairs": significance(res["runs"])}
     return {**st, "answers": answers(st)}
 
 
@@ -198,34 +239,53 @@ def _below(p: float | None) -> bool:
     return p is not None and bool(np.isfinite(p)) and p < LEVEL
 
 
+def _outcome(row: dict[str, Any] | None, key: str) -> int | None:
+    """One test's reading: +1 / −1 (significant, REFORMA's value higher / lower), 0 (not significant), None (no
+    test: the row is absent or its p undefined). Two-sided p: the sign is the observed difference's."""
+    if row is None or not np.isfinite(row[key]):
+        return None
+    return (1 if row["diff"] > 0 else -1) if _below(row[key]) else 0
+
+
+# each test's words, by outcome; the drop's +1 is REFORMA dropping more
+_ATTACK = {1: "higher under attack", -1: "lower under attack", 0: "no significant difference under attack",
+           None: "not tested under attack (p undefined)"}
+_NOMINAL = {1: "higher undisturbed", -1: "lower undisturbed", 0: "no significant difference undisturbed",
+            None: "not tested undisturbed"}
+_DROP = {1: "a larger drop", -1: "a smaller drop", 0: "no significant difference in the drop",
+         None: "the drop not tested"}
+READINGS = (  # (reading, the outcomes it needs: attack, nominal, drop; None there = not needed)
+    ("more robust", (1, None, -1)),
+    ("less robust", (-1, None, 1)),
+    ("its lead under attack is what is left of its undisturbed lead", (1, 1, 1)),
+    ("its lead under attack is not shown to be more than its undisturbed lead", (1, 1, 0)),
+)
+
+
 def _robustness(lvl: dict, nom: dict | None, drp: dict | None) -> tuple[str, str]:
-    """(verdict, sentence) for REFORMA against one baseline: its rows of the primary (learned), nominal (none) and
-    drop families."""
-    said = (f"under attack {lvl['mean_a']:.3f} vs {lvl['mean_b']:.3f} ({lvl['diff']:+.3f}, Holm p = "
+    """(verdict, sentence) for REFORMA against one baseline from its rows of the primary (learned), nominal (none)
+    and drop families: a word per test, and a reading only where every test it needs reads as it requires."""
+    said = (f"under attack {lvl['mean_a']:.3f} vs {lvl['mean_b']:.3f} ({lvl['diff']:+.3f}, primary Holm p = "
             f"{_p(lvl['holm_p'])})")
     if nom is not None:
-        said += f"; undisturbed {nom['diff']:+.3f} (Holm p = {_p(nom['holm_p'])})"
+        said += (f"; undisturbed {nom['mean_a']:.3f} vs {nom['mean_b']:.3f} ({nom['diff']:+.3f}, Holm p = "
+                 f"{_p(nom['holm_p'])} on none)")
     if drp is not None:
-        said += f"; drop from undisturbed {drp['mean_a']:.3f} vs {drp['mean_b']:.3f} (Holm p = {_p(drp['holm_p'])})"
-    smaller = drp is not None and _below(drp["holm_p"]) and drp["diff"] < 0
-    larger = drp is not None and _below(drp["holm_p"]) and drp["diff"] > 0
-    if not _below(lvl["holm_p"]):
-        verdict = "no significant difference under attack"
-    elif lvl["diff"] > 0:
-        verdict = ("more robust: higher under attack and a smaller drop" if smaller else
-                   "higher under attack, though it drops more: the lead is nominal return" if larger else
-                   "higher under attack, with no significant difference in the drop: the lead is not shown to be "
-                   "more than its nominal return")
-    else:
-        verdict = "lower under attack" + (", with a larger drop" if larger else "")
-    return verdict, said
+        said += (f"; drop from undisturbed {drp['mean_a']:.3f} vs {drp['mean_b']:.3f} (Holm p = "
+                 f"{_p(drp['holm_p'])} on the drop)")
+    got = (_outcome(lvl, "holm_p"), _outcome(nom, "holm_p"), _outcome(drp, "holm_p"))
+    words = f"{_ATTACK[got[0]]}, {_NOMINAL[got[1]]}, {_DROP[got[2]]}"
+    reading = next((r for r, need in READINGS if all(n is None or g == n for g, n in zip(got, need, strict=True))),
+                   None)
+    return (f"{reading}: {words}" if reading else words), said
 
 
 def answers(st: dict[str, Any]) -> list[dict[str, Any]]:
     """The three questions (issue: is REFORMA more robust or does it only keep nominal return; does the latent help,
     REFORMA vs ROLAH-DR; does ā in ρ help, REFORMA vs REFORMA-n), each answered from the tests of `statistics` by
-    fixed rules at LEVEL: a difference is claimed only where its corrected test is below it."""
-    by = {k: {r["b"]: r for r in st.get(k, [])} for k in ("primary", "nominal", "drop")}
+    fixed rules at LEVEL: a difference is claimed only where the test it names is below it. The first two need the
+    primary family; a table without it leaves them out."""
+    by = {k: {r["b"]: r for r in st.get(k) or []} for k in ("primary", "nominal", "drop")}
     out = []
     rows = [(b, *_robustness(lvl, by["nominal"].get(b), by["drop"].get(b))) for b, lvl in by["primary"].items()]
     out.append({"question": "Is REFORMA more robust, or does it only keep nominal return?",
@@ -235,27 +295,41 @@ def answers(st: dict[str, Any]) -> list[dict[str, Any]]:
                 "per_method": [{"b": b, "verdict": v, "evidence": e} for b, v, e in rows if b == "rolah-dr"]})
     paired = next((r for r in st.get("paired", []) if r["category"] == "learned"), None)
     if paired is not None:
-        verdict = (("REFORMA higher" if paired["diff"] > 0 else "REFORMA-n higher") if _below(paired["paired_p"])
-                   else "no significant difference")
+        verdict = {1: "REFORMA higher under attack", -1: "REFORMA-n higher under attack",
+                   0: "no significant difference under attack",
+                   None: "not tested (p undefined: the paired differences have no spread)"}[
+            _outcome(paired, "paired_p")]
         evidence = (f"learned {paired['mean_a']:.3f} vs {paired['mean_b']:.3f}, paired difference "
-                    f"{paired['diff']:+.3f} ± {paired['diff_std']:.3f} over {paired['seeds']} seeds (paired p = "
-                    f"{_p(paired['paired_p'])}); both start phase 2 from the same phase 1 (program and seeds)")
+                    f"{paired['diff']:+.3f} ± {_std(paired['diff_std'])} ({STD_NOTE}) over {paired['seeds']} seeds "
+                    f"(paired p = {_p(paired['paired_p'])}); both start phase 2 from the same phase 1 (program and "
+                    "seeds)")
         out.append({"question": "Does ā in ρ help (REFORMA vs REFORMA-n)?",
                     "per_method": [{"b": "reforma-n", "verdict": verdict, "evidence": evidence}]})
     return [a for a in out if a["per_method"]]  # a table without the methods a question needs leaves it out
 
 
 def answers_md(ans: list[dict[str, Any]]) -> str:
-    lines = [f"**The three questions**, read by fixed rules: a difference is claimed only where its test (Holm-"
-             f"corrected within the primary family; paired for REFORMA vs REFORMA-n) is below {LEVEL}.", ""]
+    needs = "; ".join(f"*{r}* needs " + ", ".join(w[g] for w, g in zip((_ATTACK, _NOMINAL, _DROP), need, strict=True)
+                                                  if g is not None) for r, need in READINGS)
+    lines = [f"**The three questions**, read by fixed rules at {LEVEL}: each word of a verdict is one test's, as its "
+             "evidence names it (under attack: the primary family's Holm p; undisturbed and the drop: the same family "
+             "on none and on the drop, each Holm-corrected over its four comparisons, secondary; REFORMA vs "
+             "REFORMA-n: the paired p); a direction is claimed only where its test is below the level, and \"no "
+             f"significant difference\" is not \"the same\". A reading needs every test it names: {needs}.", ""]
     for a in ans:
         lines.append(f"- *{a['question']}*")
         lines += [f"  - vs {r['b']}: **{r['verdict']}** — {r['evidence']}" for r in a["per_method"]]
     return "\n".join(lines) + "\n"
 
 
+def _family_untested(missing: list[str]) -> str:
+    return (f"**not tested**: the table has no {', '.join(missing)}, and Holm runs over the declared family only "
+            "(never over the members present)")
+
+
 def statistics_md(st: dict[str, Any]) -> str:
     p = _p
+    missing = st.get("family_missing", {})
 
     def family(rows: list[dict[str, Any]]) -> list[str]:
         return ["| a | b | mean a | mean b | a − b | Welch p | Holm p |", "|---|---|---|---|---|---|---|"] + [
@@ -264,39 +338,45 @@ def statistics_md(st: dict[str, Any]) -> str:
 
     lines = [answers_md(st["answers"])] if st.get("answers") else []
     lines += ["**Primary family** (declared before reading, SPEC §8): REFORMA vs each of PPO, RARL, ROLAH and "
-              "ROLAH-DR on the learned category; Welch's t-test across seeds, Holm-corrected over the family.", "",
-              *family(st["primary"])]
+              "ROLAH-DR on the learned category; Welch's t-test across seeds (two-sided), Holm-corrected over the "
+              "four."]
+    lines += ["", *family(st["primary"])] if st["primary"] is not None else [
+        "It is " + _family_untested(missing["primary"]) + ", so the questions it answers are not read."]
     for key, what in (("nominal", "the undisturbed return (none)"),
                       ("drop", "the drop from the undisturbed return, none − learned, seed by seed")):
-        if st.get(key):
-            lines += ["", f"The same family on {what}:", "", *family(st[key])]
+        if st.get(key) is not None:
+            lines += ["", f"The same family on {what} (secondary):", "", *family(st[key])]
+        elif key in missing:
+            lines += ["", f"The same family on {what}: " + _family_untested(missing[key]) + "."]
     if st["paired"]:
         lines += ["", "**REFORMA vs REFORMA-n** (paired t-test over seeds: seed i of both shares its phase 1, the "
-                  "same seeds and program, so the pair differs only in ρ's input):", "",
-                  "| category | REFORMA | REFORMA-n | paired difference | paired p |", "|---|---|---|---|---|"]
+                  "same seeds and program, so the pair differs only in ρ's input; " + STD_NOTE + "):", "",
+                  "| category | REFORMA | REFORMA-n | paired difference ± std | paired p |", "|---|---|---|---|---|"]
         lines += [f"| {r['category']} | {r['mean_a']:.3f} | {r['mean_b']:.3f} | {r['diff']:+.3f} ± "
-                  f"{r['diff_std']:.3f} | {p(r['paired_p'])} |" for r in st["paired"]]
+                  f"{_std(r['diff_std'])} | {p(r['paired_p'])} |" for r in st["paired"]]
     if st["alpha_drops"]:
         lines += ["", "**Secondary**: per α, the attacked return and the drop from the undisturbed return of the same "
                   "seeds (paired t-test of the drop), with the spread across adversary seeds beside the spread "
-                  "across policy seeds:", "",
-                  "| method | condition | α | attacked (± std across seeds) | drop | drop p | std across adversary "
-                  "seeds |", "|---|---|---|---|---|---|---|"]
+                  f"across policy seeds ({STD_NOTE}):", "",
+                  "| method | condition | α | attacked (± std across seeds) | drop ± std | drop p | std across "
+                  "adversary seeds |", "|---|---|---|---|---|---|---|"]
         lines += [f"| {r['method']} | {r['condition']} | {r['alpha']:g} | {r['attacked']:.3f} ± "
-                  f"{r['attacked_std_across_seeds']:.3f} | {r['drop']:+.3f} ± {r['drop_std']:.3f} | {p(r['drop_p'])} | "
-                  + ("–" if r["adversary_spread"] is None else f"{r['adversary_spread']:.3f}") + " |"
-                  for r in st["alpha_drops"]]
+                  f"{_std(r['attacked_std_across_seeds'])} | {r['drop']:+.3f} ± {_std(r['drop_std'])} | "
+                  f"{p(r['drop_p'])} | " + _std(r["adversary_spread"]) + " |" for r in st["alpha_drops"]]
     return "\n".join(lines) + "\n\n" + significance_md(st["pairs"])
 
 
 def write_table(res: dict[str, Any], out: Path, header: str) -> dict[str, Any]:
     """Tables II/III from an `evaluate.evaluate_runs` result: `<name>.json|md|png` in `out`, with the paper's values,
-    the oracle-relative returns and the statistics. Returns the result with those added."""
+    the oracle-relative returns and the statistics. Every std across seeds is the sample std (`with_sample_std`).
+    Returns the result with those added."""
     name = table_name(res["task"], res["controller"])
+    res = with_sample_std(res)
     res = {**res, "statistics": statistics(res), "paper": paper_values(res["task"])}
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / f"{name}.json", res)
-    text = f"# {name}\n\n{header}\n\n" + evaluate.markdown(res, paper_values(res["task"])) + "\n"
+    text = (f"# {name}\n\n{header}\n\nCells: mean across seeds; the categories and overall: mean ± std across seeds "
+            f"({STD_NOTE}).\n\n" + evaluate.markdown(res, paper_values(res["task"])) + "\n")
     if res.get("oracle_return_mean"):
         rel = {**res, "runs": [{**r, **r["oracle_relative"]} for r in res["runs"] if r.get("oracle_relative")]}
         text += (f"Oracle-relative return Σ R / Σ R* (R*: an ideal straight flight of each episode's drone at its "
@@ -344,19 +424,20 @@ def table4_header(res: dict[str, Any]) -> str:
     return (f"# Table IV: ROLAH herd size and worst-k (hover)\n\n`{_command(res)}`; evaluated on {_devices(res)}; "
             f"{s['seeds']} seeds per configuration, {s['steps']:,} env steps per seed ({s['preset']} preset, "
             f"{how}); {s['episodes']} evaluation episodes (the same for every configuration); learned "
-            f"adversary at α_train = {s['alpha_train']}: {budget_text(b)}. Cells: mean ± std across seeds; (paper) = "
-            "the paper's Table IV, its learned column at its α_train = 0.01.\n\n")
+            f"adversary at α_train = {s['alpha_train']}: {budget_text(b)}. Cells: mean ± std across seeds "
+            f"({STD_NOTE}); (paper) = the paper's Table IV, its learned column at its α_train = 0.01.\n\n")
 
 
 def table4_md(res: dict[str, Any]) -> str:
     """A row per (m, k): ours (mean ± std across seeds) and the paper's value per condition."""
+    res = with_sample_std(res)
     pap = {(q["herd_size"], q["worst_k"]): q for q in res.get("paper", [])}
     head = ["m", "k", *_TABLE4_LABELS.values(), *[f"{v} (paper)" for v in _TABLE4_LABELS.values()]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for c in sorted(res["configs"], key=lambda c: (c["herd_size"], c["k"])):
         q = pap.get((c["herd_size"], c["worst_k"]), {})
         cells = [str(c["herd_size"]), f"{c['worst_k']} → {c['k']}"]
-        cells += [f"{c['conditions'][n]['mean']:.3f} ± {c['conditions'][n]['std']:.3f}" for n in TABLE4_CONDITIONS]
+        cells += [f"{c['conditions'][n]['mean']:.3f} ± {_std(c['conditions'][n]['std'])}" for n in TABLE4_CONDITIONS]
         cells += [f"{q[n]:.2f}" if n in q else "–" for n in TABLE4_CONDITIONS]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -369,11 +450,12 @@ def fig3_header(res: dict[str, Any]) -> str:
             f"{s['episodes']} evaluation episodes per seed (the same for every method); learned adversary at each α: "
             f"{budget_text(b)}; α = 0 is the "
             f"undisturbed return. Training range of α: [0, {s['train_range'][1]:g}] (α_train = {s['alpha_train']})."
-            " Cells: mean ± std across seeds.\n\n")
+            f" Cells: mean ± std across seeds ({STD_NOTE}).\n\n")
 
 
 def fig3_md(res: dict[str, Any]) -> str:
     """A table per task: α, α / α_train, mean ± std per method and (for two methods) their difference."""
+    res = with_sample_std(res)
     lines = []
     s = res["settings"]
     for task, entry in res["tasks"].items():
@@ -382,7 +464,7 @@ def fig3_md(res: dict[str, Any]) -> str:
         lines += [f"**{task}**", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for i, a in enumerate(s["alphas"]):
             cells = [f"{a:g}", f"{a / s['alpha_train']:.2f}"]
-            cells += [f"{entry['runs'][m]['mean'][i]:.3f} ± {entry['runs'][m]['std'][i]:.3f}" for m in ms]
+            cells += [f"{entry['runs'][m]['mean'][i]:.3f} ± {_std(entry['runs'][m]['std'][i])}" for m in ms]
             if len(ms) == 2:
                 cells.append(f"{entry['runs'][ms[0]]['mean'][i] - entry['runs'][ms[1]]['mean'][i]:+.3f}")
             lines.append("| " + " | ".join(cells) + " |")
@@ -392,19 +474,20 @@ def fig3_md(res: dict[str, Any]) -> str:
 
 def plot_fig3(res: dict[str, Any], path: str | Path) -> None:
     """A panel per task: mean normalized return across seeds (± std) against α, a line per method; the shaded band
-    is the training range of α."""
+    is the training range of α. Error bars: the sample std (ddof = 1)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    res = with_sample_std(res)
     s = res["settings"]
     n = len(res["tasks"])
     fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4), squeeze=False)
     for ax, (task, entry) in zip(axes[0], res["tasks"].items(), strict=True):
         for j, (m, r) in enumerate(entry["runs"].items()):
             ax.errorbar(s["alphas"], r["mean"], yerr=r["std"], marker="o", capsize=3, color=f"C{j}",
-                        label=f"{m.upper()} ({r['seeds']} seeds)")
+                        label=f"{m.upper()} ({r['seeds']} seeds; ± sample std)")
         ax.axvspan(*s["train_range"], color="gray", alpha=0.12, label="training range of α")
         ax.axvline(s["alpha_train"], color="gray", lw=0.8, ls=":", label=f"α_train = {s['alpha_train']:g}")
         ax.set_xlabel("α (learned adversary)")

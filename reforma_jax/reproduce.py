@@ -19,6 +19,10 @@ estimated device time (from measured rates, or from DIR/timings.json once units 
     python -m reforma_jax.reproduce --out paper                 # the paper, GPU preset: 10 seeds, both controllers
     python -m reforma_jax.reproduce --out paper --only table2 --controllers parity
     python -m reforma_jax.reproduce --out /tmp/tiny --preset tiny --controllers parity   # 2-core CPU: about 18 min
+    python -m reforma_jax.reproduce --out paper --kept experiments/results   # what the repository keeps is done
+
+`--kept FOLDER` starts from finished work kept in the repository: `python -m reforma_jax.archive export DIR FOLDER`
+writes DIR's finished runs (policies and summaries, no checkpoints) and units there, compactly.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rundir import RunDir
 from reforma_jax.sim.quadrotor import PHYSICS, SIM_VERSION
+from reforma_jax.stats import sample_std
 from reforma_jax.store import Store, digest, now
 
 TASKS = ("hover", "gate")
@@ -254,11 +259,30 @@ def _train_estimate(ctx: Context, cfg: TrainConfig, shared: bool = False) -> tup
     return t + c, c
 
 
-def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train", twin: Path | None = None) -> Unit:
-    """`twin`: the run dir of this run's phase-1 twin, trained earlier in the plan: phase 2 starts from its phase 1."""
+def _kept_only(d: Path) -> bool:
+    """A finished run without checkpoints: one copied from kept results (--kept), which holds its policies only."""
+    from reforma_jax import checkpoint
+
+    return _finished(d) and checkpoint.latest_step(RunDir(d).phase("phase1").checkpoints) is None
+
+
+def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train", twin: Path | None = None,
+               needs_checkpoints: Callable[[], bool] = lambda: False, then: Callable[[], Any] | None = None) -> Unit:
+    """`twin`: the run dir of this run's phase-1 twin, trained earlier in the plan: phase 2 starts from its phase 1,
+    unless the twin was copied from kept results without its checkpoints (this run then trains its own phase 1: the
+    same program on the same seeds). `needs_checkpoints()`: whether a later unit reads this run's checkpoints (Fig. 4
+    reads μ, which no exported policy holds): a run copied from kept results is then trained again. `then()`: that
+    unit's work, done as soon as the run is trained, while its checkpoints are surely there (a run kept by an export
+    holds none); its time is that unit's estimate."""
     from reforma_jax import checkpoint, train
 
     d, label = run_dir(ctx, cfg), run_label(cfg)
+
+    def source() -> Path | None:  # asked when it runs: the twin may be trained again in this command (Fig. 4's)
+        return None if twin is None or _kept_only(twin) else twin
+
+    def is_done() -> bool:
+        return _finished(d) and not (needs_checkpoints() and _kept_only(d))
 
     def run(progress: Callable[[float], None]) -> None:
         total = cfg.num_chunks * cfg.iters_per_chunk + (cfg.adapt_iters if cfg.has_adaptation else 0)
@@ -268,18 +292,21 @@ def train_unit(ctx: Context, cfg: TrainConfig, stage: str = "train", twin: Path 
             done[phase] = row["iteration"]
             progress((done["phase1"] + done["phase2"]) / total)
 
-        own = RunDir(d).phase("phase1" if twin is None else "phase2").checkpoints
+        src = source()
+        own = RunDir(d).phase("phase1" if src is None else "phase2").checkpoints
         s = train.run(cfg, d, resume=checkpoint.latest_step(own) is not None, progress=False, progress_fn=on_chunk,
-                      deadline=ctx.deadline, phase1_from=twin)
+                      deadline=ctx.deadline, phase1_from=src)
         if s["interrupted"]:
             raise Stopped(f"training {label} stopped at a checkpoint")
+        if then is not None:
+            then()
 
     def prepare() -> None:  # the phases still to train: phase 2 only when phase 1 is the twin's or is finished here
-        in_phase2 = twin is not None or checkpoint.latest_step(RunDir(d).phase("phase2").checkpoints) is not None
+        in_phase2 = source() is not None or checkpoint.latest_step(RunDir(d).phase("phase2").checkpoints) is not None
         train.precompile(cfg, phase1=not in_phase2)
 
-    t, c = _train_estimate(ctx, cfg, shared=twin is not None)
-    return Unit(stage, label, t, lambda: _finished(d), run, prepare=prepare, compile=c)
+    t, c = _train_estimate(ctx, cfg, shared=source() is not None)
+    return Unit(stage, label, t, is_done, run, prepare=prepare, compile=c)
 
 
 def run_of(ctx: Context, controller: str, task: str, method: str) -> tuple[TrainConfig, Path]:
@@ -435,8 +462,14 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
             needed[(c0, "gate", "reforma")] = run_of(ctx, c0, "gate", "reforma")
         planned |= {d for _, d in needed.values()}
         # a run whose phase-1 twin is trained earlier in the plan starts phase 2 from it (REFORMA-n from REFORMA)
-        units += [train_unit(ctx, cfg, twin=t if (t := twin_dir(ctx, cfg)) in planned else None)
-                  for cfg, _ in needed.values()]
+        # Fig. 4's run: its data is computed as soon as it is trained, and the run trained again where it was
+        # copied from kept results (--kept) without checkpoints and the data is not kept
+        fig4_run = run_of(ctx, c0, "gate", "reforma")[1] if "fig4" in stages and "gate" in ctx.tasks else None
+        fig4 = {"needs_checkpoints": lambda: _fig4_data(ctx, fig4_run, compute=False) is None,
+                "then": lambda: _fig4_data(ctx, fig4_run, compute=True)}
+        units += [train_unit(ctx, cfg, twin=t if (t := twin_dir(ctx, cfg)) in planned else None,
+                             **(fig4 if d == fig4_run else {}))
+                  for cfg, d in needed.values()]
     if "evaluate" in stages:
         units += [eval_unit(ctx, cfg, d, f"{'-'.join(k)}", fixed, learned, "evaluate") for k, (cfg, d) in runs.items()]
     if "tables" in stages:
@@ -462,7 +495,9 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
         cfg, d = run_of(ctx, c0, "gate", "reforma")
         units.append(Unit("fig4", "fig4_latent_gate", _fig4_estimate(ctx, cfg),
                           lambda: _fig4_data(ctx, d, compute=False) is not None,
-                          lambda _p: write_fig4(ctx, d)))
+                          lambda _p: _fig4_data(ctx, d, compute=True)))
+        # the figure of the kept data, written every time as the tables are (the data may come from --kept)
+        units.append(derived("fig4", "fig4_latent_gate.png", lambda: write_fig4(ctx, d)))
     if "report" in stages:
         units.append(derived("report", "report.md", lambda: write_report(ctx)))
     return units
@@ -540,7 +575,7 @@ def write_fig3(ctx: Context) -> dict[str, Any]:
             names = ["none" if a == 0 else f"learned@{a:g}" for a in alphas]
             ps = np.array([per[n] for n in names])  # [alphas, seeds]
             entry["runs"][m] = {"run_dir": str(d), "seeds": ps.shape[1], "conditions": names,
-                                "per_seed": ps.tolist(), "mean": ps.mean(1).tolist(), "std": ps.std(1).tolist(),
+                                "per_seed": ps.tolist(), "mean": ps.mean(1).tolist(), "std": sample_std(ps),
                                 "per_adversary": {n: v for n, v in per.items() if n.endswith(":per_adversary")}}
         res["tasks"][t] = entry
     out = ctx.out / "figures"
@@ -817,6 +852,11 @@ def main(argv: list[str] | None = None) -> int:
                          f"stages it needs ({artifacts}; table2 "
                          "is hover's, table3 gate's); the report is always written, e.g. --only table2,fig3 "
                          "(default: everything)")
+    ap.add_argument("--kept", default=None, metavar="FOLDER",
+                    help="kept results to start from, e.g. experiments/results (python -m reforma_jax.archive export "
+                         "DIR FOLDER writes them): their finished runs (policies, no checkpoints) and units are copied "
+                         "into DIR first, --dry-run included, and not computed again; those of another config, "
+                         "simulator or store version are not used")
     ap.add_argument("--dry-run", action="store_true", help="print the plan with estimated device time; run nothing")
     ap.add_argument("--estimate-for", choices=("gpu", "h100", "h200", "cpu"), default=None,
                     help="the device the plan is for: its measured rates and, with --preset auto, its preset "
@@ -878,6 +918,18 @@ def main(argv: list[str] | None = None) -> int:
                   store=Store(out / "store"), methods=chosen, backend=device, physics=args.physics,
                   deadline=None if args.time_limit is None else time.perf_counter() + args.time_limit,
                   ahead=ahead_on(device))
+    if args.kept:  # before the plan: what it finds kept there is done
+        from reforma_jax import archive
+
+        try:
+            got = archive.seed(Path(args.kept), out)
+        except archive.ArchiveError as e:
+            print(f"error: --kept: {e}", file=sys.stderr)
+            return 2
+        stale = f"; not used, of another simulator or store version: {got['stale_runs']} run(s), " \
+                f"{got['stale_units']} unit(s)" if got["stale_runs"] or got["stale_units"] else ""
+        print(f"kept results {args.kept}: {got['runs']} run(s) and {got['units']} unit(s) copied into {out}{stale}",
+              flush=True)
     units = plan(ctx, stages)
     print(dry_run(ctx, units), flush=True)  # for the device the plan is for, with its compile ahead
     if args.dry_run:

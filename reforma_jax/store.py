@@ -8,6 +8,9 @@ a writer killed at any moment (SIGKILL included) leaves either the old state or 
 temporary file is ignored. A file that does not parse is treated as missing and recomputed.
 
     STORE/units/<2 hex>/<key>.json    {"key": {...determinants...}, "value": {...}, "made": {...provenance...}}
+
+`reforma_jax.archive` keeps a store's units in the repository, one JSON-lines file per training run, and copies them
+back into a store (`Store.add`) under the same keys.
 """
 
 from __future__ import annotations
@@ -72,27 +75,47 @@ class Store:
         """Keep a finished unit (atomically: a temporary file, flushed, then renamed)."""
         if self.root is None:
             return
-        key = digest(determinants)
+        self._write(digest(determinants), {"key": determinants, "value": value,
+                                           "made": {"time": now(), **(made or {})}}, sync=True)
+        self.puts += 1
+
+    def add(self, key: str, unit: dict[str, Any]) -> bool:
+        """Keep a unit made elsewhere (`reforma_jax.archive`) under its key, unless the store has it: whether it was
+        added. Atomic, as `put`, but not flushed to disk one by one: thousands are added at once, and a lost one is
+        only computed again."""
+        if self.root is None or self._path(key).is_file():
+            return False
+        self._write(key, unit, sync=False)
+        return True
+
+    def _write(self, key: str, unit: dict[str, Any], sync: bool) -> None:
         path = self._path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        body = json.dumps({"key": determinants, "value": value,
-                           "made": {"time": now(), **(made or {})}})
         with tmp.open("w") as f:
-            f.write(body)
-            f.flush()
-            os.fsync(f.fileno())
+            f.write(json.dumps(unit))
+            if sync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
-        self.puts += 1
 
     def units(self) -> list[dict[str, Any]]:
         """Every readable unit (key, value, made), for inspection."""
+        return [unit for _, unit in self.items(current=False)]
+
+    def items(self, current: bool = True) -> list[tuple[str, dict[str, Any]]]:
+        """[(key, unit)] of every readable unit, by key; `current`: only those whose key is the digest of their
+        determinants under this VERSION (a unit kept before VERSION changed is never found again)."""
         if self.root is None or not (self.root / "units").is_dir():
             return []
         out = []
         for p in sorted((self.root / "units").glob("*/*.json")):
             try:
-                out.append(json.loads(p.read_text()))
+                unit = json.loads(p.read_text())
             except (OSError, ValueError):
                 continue
+            if not isinstance(unit, dict) or not isinstance(unit.get("key"), dict) or "value" not in unit:
+                continue
+            if not current or digest(unit["key"]) == p.stem:
+                out.append((p.stem, unit))
         return out

@@ -3,7 +3,7 @@
 A record says how many adversaries the protagonist trains against (the herd, m) and how many of them attack at a
 time (worst k, paper eq. 3), how each episode's adversary strength α is drawn in training, what the protagonist
 sees (π(s_t, ā_{t−1}) or π(s_t, ā_{t−1}, z_t) with z_t from an encoder) and whether a second phase trains an
-adaptation module ρ that replaces the privileged latent at deployment. `train.py` builds its programs from the
+adaptation module ρ that replaces the privileged latent at deployment. `training/` builds its programs from the
 record; the PPO core (rl/ppo.py, rl/rollout.py, rl/networks.py) knows none of this.
 
 Adding a method is one `register(Method(...))` call (tests/test_methods.py registers a toy one); the CLIs (`train`,

@@ -31,7 +31,7 @@ def main() -> None:
     mesh = shd.make_mesh(cfg, devices)
     program = train.make_train(cfg, mesh)
     carry = shd.place(mesh, host0)
-    chunk = train._compiled(program, carry)[0]
+    chunk = train.compile_phase(program, carry)[0]
     rewards = []
     for _ in range(chunks):
         carry, m = chunk(carry)

@@ -237,7 +237,7 @@ def test_phase2_acts_with_z_hat_from_rho():
     carry = prog.init_seeds(train.make_train(cfg).init_seeds(keys), keys)
     louder = carry.replace(adapt=carry.adapt.replace(rho=jax.tree.map(lambda x: 3.0 * x, carry.adapt.rho)))
     mesh = shd.single_device_mesh()
-    chunk, _, _ = train._compiled(prog, shd.place(mesh, carry))
+    chunk, _, _ = train.compile_phase(prog, shd.place(mesh, carry))
     fly = lambda c: np.asarray(chunk(shd.place(mesh, jax.tree.map(jnp.copy, c)))[0].env_state.sim.body.qpos)  # noqa: E731
     a, b, a_again = fly(carry), fly(louder), fly(carry)
     np.testing.assert_array_equal(a, a_again)  # the program is deterministic: the difference below is ρ's

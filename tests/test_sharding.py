@@ -66,7 +66,7 @@ def test_sharded_run_equals_single_device_run(tmp_path):
                          env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     # meanwhile, the reference on this process's single device
     carry = shd.place(mesh, host0)
-    chunk = train._compiled(program, carry)[0]
+    chunk = train.compile_phase(program, carry)[0]
     rewards = []
     for _ in range(2):
         carry, m = chunk(carry)

@@ -2,100 +2,102 @@
 
 Trains fresh adversaries far past the evaluation budget against frozen trained policies (the first --policy-seeds
 seeds of each run given, every method and task), at α_train and 1.5 α_train, and records the attacked return of
-each adversary on fixed episodes every --every PPO iterations. The budget is the §8 rule applied to the curve of
-the strongest adversary's return (mean over every policy of every run): the smallest number of adversary env steps
-B such that the last quarter of training, from 0.75 B to B, lowers it by less than --tolerance (0.005), at B and at
-every later point of the curve. It is one budget for every policy and method, per α.
+each adversary on fixed episodes every --every PPO iterations (`reforma_jax.convergence.curves`). Each run is one
+method's curve: the mean over its policy seeds of the strongest adversary's return. SPEC §8's rule reads each
+method's own budget off its own curve: the smallest number of adversary env steps B such that the last quarter of
+training, from 0.75 B to B, lowers it by less than --tolerance (0.005), at B and at every later point of the curve.
+The budget of a (task, controller, α) is the largest of its methods' own budgets, and where a method's curve has not
+converged within what was trained (or was measured on fewer than --policy-seeds seeds) it is the longest attack
+(`convergence.budgets_from_curves`). `python -m reforma_jax.reproduce` runs the same study on its own runs (its
+budgets stage).
 
     python experiments/attack_convergence.py --runs DIR/runs/parity-* --out experiments/results/figures
+    python experiments/attack_convergence.py --runs DIR/runs/parity-hover-* --max-env-steps 100000000  # to the rule
     python experiments/attack_convergence.py --runs RUN --preset tiny --out /tmp/conv     # CPU smoke run
 
-Writes `attack_convergence.{json,png}` to --out (every curve, each policy seed × adversary seed, and the budget
-per α) and prints the budget per α. Every α of a run trains in one program. The JSON is written after each run, and
-the same command continues a stopped study: runs already in --out's JSON (same settings) are kept, not redone, and
-each run records the command, date and devices that made it.
+Without --max-env-steps every curve has --segments points; with it, each α's curve runs until the rule has held from
+its budget B to --confirm x B (default 2), or to that many env steps per adversary (the cap, and then the longest
+attack): a curve is trained segment by segment with its adversaries kept, never restarted.
+
+Writes `attack_convergence.{json,png}` to --out (every curve, each policy seed × adversary seed, and per α each
+method's own budget and each (task, controller)'s) and prints them. Every α of a run trains in one program. The JSON
+is written after each run, and the same command continues a stopped study: runs already in --out's JSON (same
+settings) are kept, not redone, and each run records the command, date and devices that made it.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from reforma_jax import evaluate, prng
+from reforma_jax import convergence, evaluate
 from reforma_jax.config import ALPHA_TRAIN
-from reforma_jax.policy import fingerprint
 from reforma_jax.rl import attack
 from reforma_jax.runlog import versions, write_json
-from reforma_jax.treeutil import index, stack
+from reforma_jax.treeutil import index
 
-# Knob defaults per preset (gpu: the tables' attack settings, trained to 13M env steps; tiny: a CPU smoke run).
+# Knob defaults per preset (gpu: the tables' attack settings, 10 points of 20 iterations; tiny: a CPU smoke run).
 DEFAULTS = {"gpu": dict(envs=2048, unroll=32, minibatches=4, every=20, segments=10, adv_seeds=3, episodes=256),
             "tiny": dict(envs=16, unroll=8, minibatches=2, every=1, segments=4, adv_seeds=2, episodes=8)}
 
 
-@functools.lru_cache(maxsize=8)
-def segment_program(env: Any, ppo_cfg: Any, envs: int, unroll: int, every: int) -> Any:
-    """(policies [S], adversaries [A, S, n], keys [A, S, n], score keys [E], α [A]) → (adversaries trained `every`
-    more iterations, their attacked returns [A, S, n] on the score keys); one program, vmapped over α × policies ×
-    adversaries (α is data, so every α of the study trains side by side)."""
-    train_seg = attack.make_attack(env, ppo_cfg, envs, unroll, every)
-
-    def per_policy(policy, advs, keys, score_keys, alpha):
-        trained, _ = jax.vmap(train_seg, in_axes=(None, 0, 0, None))(policy, advs, keys, alpha)
-        ret = jax.vmap(lambda a: jnp.mean(attack.attacked_returns(env, policy, a, score_keys, alpha)))(trained.params)
-        return trained, ret
-
-    per_alpha = jax.vmap(per_policy, in_axes=(0, 0, 0, None, None))
-    return jax.jit(jax.vmap(per_alpha, in_axes=(None, 0, 0, None, 0)))
+def attack_knobs(k: dict[str, Any]) -> attack.AttackBudget:
+    """The study's adversaries as an `AttackBudget` (its seeds, envs, unroll and minibatches)."""
+    return attack.AttackBudget(seeds=k["adv_seeds"], envs=k["envs"], unroll=k["unroll"], minibatches=k["minibatches"])
 
 
-def curves(env: Any, policies: Any, alphas: list[float], k: dict[str, Any], seed: int) -> dict[str, Any]:
-    """Per α: the attacked return of each policy seed × adversary seed after every segment of training. Each α's
-    adversaries have their own streams (the same as when that α is studied alone)."""
-    ppo_cfg = attack.AttackBudget(minibatches=k["minibatches"]).ppo
-    program = segment_program(env, ppo_cfg, k["envs"], k["unroll"], k["every"])
-    root = jax.random.PRNGKey(seed)
-    prints = [fingerprint(index(policies, i)) for i in range(evaluate.seed_count(policies))]
-    roots = [[prng.stream(root, f"convergence/{alpha:g}/{fp}") for fp in prints] for alpha in alphas]  # [A][S]
-    advs = stack([stack([attack.fresh_adversaries(prng.stream(r, "init"), k["adv_seeds"], ppo_cfg) for r in rs])
-                  for rs in roots])
-    score = jax.random.split(prng.stream(root, "convergence/episodes"), k["episodes"])
-    out, t0 = [], time.perf_counter()
-    for s in range(k["segments"]):
-        keys = jnp.stack([jnp.stack([jax.random.split(prng.stream(r, f"segment{s}"), k["adv_seeds"]) for r in rs])
-                          for rs in roots])
-        advs, ret = program(policies, advs, keys, score, jnp.float32(alphas))
-        ret = np.asarray(ret)
-        out.append(ret)
-        steps = (s + 1) * k["every"] * k["envs"] * k["unroll"]
-        print(f"  {steps:,} env steps ({time.perf_counter() - t0:.0f} s): strongest " + ", ".join(
-            f"α = {a:g} {ret[i].min(1).mean():.3f}" for i, a in enumerate(alphas)), flush=True)
-    steps = [(s + 1) * k["every"] * k["envs"] * k["unroll"] for s in range(k["segments"])]
-    return {f"{a:g}": {"env_steps": steps, "returns": [o[i].tolist() for o in out]}  # returns: [segments][S][n]
-            for i, a in enumerate(alphas)}
+def curves(env: Any, policies: Any, alphas: list[float], k: dict[str, Any], seed: int,
+           tolerance: float = convergence.TOLERANCE) -> dict[str, Any]:
+    """Per α: the attacked return of each policy seed × adversary seed after every segment of training
+    (`convergence.curves`; with k["max_env_steps"], until the rule has held from its budget to k["confirm"] x it)."""
+    budget = attack_knobs(k)
+    cap = k.get("max_env_steps")
+    points = k["segments"] if cap is None else cap // (k["every"] * k["envs"] * k["unroll"])
+    stop = None if cap is None else (tolerance, k["confirm"])
+    return convergence.curves(env, policies, alphas, budget, every=k["every"], points=points, episodes=k["episodes"],
+                              seed=seed, stop=stop, log=lambda line: print(line, flush=True))
+
+
+def _group(label: str) -> str:
+    """A run's label task/method/controller → its (task, controller) as "task/controller" (else the label)."""
+    parts = label.split("/")
+    return f"{parts[0]}/{parts[2]}" if len(parts) == 3 else label
 
 
 def summarize(res: dict[str, Any], tolerance: float) -> dict[str, Any]:
-    """Per α: the mean curve of the strongest adversary (over every policy of every run) and its budget."""
+    """Per α: each run's own budget by SPEC §8's rule (a run is one method's curve: the mean over its policy seeds
+    of the strongest adversary), the budget of each (task, controller) (the largest of its methods'), and
+    `budget_env_steps`, the largest own budget of every run, None where a run's curve has not converged (the
+    budget is then the longest attack); the mean curve over runs (`strongest_mean`, for the figure) and each run's
+    mean spread across adversaries at its last point. A curve counts where measured on the study's
+    `policy_seeds` (the settings' value; 1 where absent)."""
+    s = res["settings"]
+    need = int(s.get("policy_seeds", 1))
     out = {}
-    for alpha in res["settings"]["alphas"]:
-        curves = [np.asarray(r["curves"][f"{alpha:g}"]["returns"]).min(2).mean(1) for r in res["runs"].values()]
-        steps = next(iter(res["runs"].values()))["curves"][f"{alpha:g}"]["env_steps"]
-        mean = np.mean(curves, axis=0)
-        spread = [float(np.mean(np.std(np.asarray(r["curves"][f"{alpha:g}"]["returns"])[-1], axis=1)))
-                  for r in res["runs"].values()]
-        out[f"{alpha:g}"] = {"env_steps": steps, "strongest_mean": mean.tolist(),
-                             "budget_env_steps": attack.budget_from_curve(steps, mean, tolerance),
-                             "adversary_spread_at_end": spread}
+    for alpha in s["alphas"]:
+        a = f"{alpha:g}"
+        runs = {label: r["curves"][a] for label, r in res["runs"].items()}
+        trained = [len(c["env_steps"]) for c in runs.values()]
+        steps = max((c["env_steps"] for c in runs.values()), key=len)
+        mean = np.mean([convergence.strongest(c["returns"])[:min(trained)] for c in runs.values()], axis=0)
+        spread = [float(np.mean(np.std(np.asarray(c["returns"])[-1], axis=1))) for c in runs.values()]
+        longest = s["max_env_steps"] if s.get("max_env_steps") else max(steps)
+        groups: dict[str, dict[str, Any]] = {}
+        for label, c in runs.items():
+            groups.setdefault(_group(label), {})[label] = c
+        per_group = convergence.budgets_from_curves(groups, tolerance, longest, min_policy_seeds=need)
+        methods = {label: m for g in per_group.values() for label, m in g["methods"].items()}
+        own = [m["own_env_steps"] for m in methods.values()]
+        out[a] = {"env_steps": steps, "strongest_mean": mean.tolist(),
+                  "methods": methods, "budgets": {g: v["budget_env_steps"] for g, v in per_group.items()},
+                  "budget_env_steps": None if None in own else max(own), "longest_env_steps": int(longest),
+                  "adversary_spread_at_end": spread}
     return out
 
 
@@ -109,15 +111,19 @@ def plot(res: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, len(alphas), figsize=(6 * len(alphas), 4.2), squeeze=False)
     for ax, alpha in zip(axes[0], alphas, strict=True):
         a = f"{alpha:g}"
-        for j, (label, r) in enumerate(res["runs"].items()):
-            c = r["curves"][a]
-            ax.plot(np.asarray(c["env_steps"]) / 1e6, np.asarray(c["returns"]).min(2).mean(1), color=f"C{j % 10}",
-                    label=label, lw=1)
         s = res["summary"][a]
-        ax.plot(np.asarray(s["env_steps"]) / 1e6, s["strongest_mean"], "k-", lw=2.5, label="mean")
+        for j, (label, r) in enumerate(res["runs"].items()):
+            c, m = r["curves"][a], s["methods"][label]
+            own = f"{m['own_env_steps'] / 1e6:.1f}M" if m["own_env_steps"] else m["status"]
+            ax.plot(np.asarray(c["env_steps"]) / 1e6, convergence.strongest(c["returns"]), color=f"C{j % 10}",
+                    label=f"{label} ({own})", lw=1)
+            if m["own_env_steps"]:
+                ax.axvline(m["own_env_steps"] / 1e6, color=f"C{j % 10}", ls=":", lw=1)
+        steps = np.asarray(s["env_steps"][:len(s["strongest_mean"])]) / 1e6
+        ax.plot(steps, s["strongest_mean"], "k-", lw=2.5, label="mean over runs")
         if s["budget_env_steps"]:
             ax.axvline(s["budget_env_steps"] / 1e6, color="k", ls="--",
-                       label=f"budget {s['budget_env_steps'] / 1e6:.1f}M (§8 rule)")
+                       label=f"budget {s['budget_env_steps'] / 1e6:.1f}M (§8 rule, every method)")
         ax.set_xlabel("adversary env steps (millions)")
         ax.set_ylabel("attacked return (strongest adversary)")
         ax.set_title(f"α = {alpha:g} ({alpha / ALPHA_TRAIN:g} × α_train)")
@@ -134,16 +140,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--preset", default="gpu", choices=tuple(DEFAULTS),
                     help="the knobs' defaults: gpu (the study's: 2048 envs, 10 points of 20 iterations, 3 adversaries, "
                          "256 episodes) or tiny (a CPU smoke run)")
-    ap.add_argument("--policy-seeds", type=int, default=2, help="how many seeds of each run to attack")
+    ap.add_argument("--policy-seeds", type=int, default=3,
+                    help="how many seeds of each run to attack (SPEC §8: at least 3); a run with fewer counts as not "
+                         "converged")
     ap.add_argument("--alphas", default=f"{ALPHA_TRAIN:g},{1.5 * ALPHA_TRAIN:g}",
                     help="the attack strengths α, comma-separated (default α_train and 1.5 α_train)")
-    ap.add_argument("--segments", type=int, default=None, help="curve points (each --every PPO iterations)")
+    ap.add_argument("--segments", type=int, default=None,
+                    help="curve points (each --every PPO iterations), without --max-env-steps")
+    ap.add_argument("--max-env-steps", type=int, default=None,
+                    help="run each curve until the rule has held from its budget B to --confirm x B, or to this many "
+                         f"env steps per adversary (e.g. {convergence.MAX_ENV_STEPS}); replaces --segments")
+    ap.add_argument("--confirm", type=float, default=2.0,
+                    help="with --max-env-steps: a curve stops once the rule has held from B to this many times B")
     ap.add_argument("--every", type=int, default=None,
                     help="PPO iterations between curve points (default: the preset's)")
     ap.add_argument("--adv-seeds", type=int, default=None,
                     help="fresh adversaries per policy seed and α (default: the preset's)")
     ap.add_argument("--episodes", type=int, default=None, help="fixed episodes of each curve point")
-    ap.add_argument("--tolerance", type=float, default=0.005,
+    ap.add_argument("--tolerance", type=float, default=convergence.TOLERANCE,
                     help="SPEC §8's rule: the most the last quarter of training may still lower the return")
     ap.add_argument("--seed", type=int, default=0, help="seed of the adversaries and the fixed episodes")
     ap.add_argument("--out", default="experiments/results/figures",
@@ -155,6 +169,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             k[name] = getattr(args, name)
     if min(k.values()) < 1 or args.policy_seeds < 1:
         ap.error("--segments, --every, --adv-seeds, --episodes and --policy-seeds must be >= 1")
+    if not args.tolerance > 0:
+        ap.error(f"--tolerance must be > 0, got {args.tolerance}")
+    if args.max_env_steps is not None:  # a curve to the rule or the cap: its length is not a setting
+        del k["segments"]
+        if args.max_env_steps // (k["every"] * k["envs"] * k["unroll"]) < 2:
+            ap.error(f"--max-env-steps {args.max_env_steps} holds fewer than 2 points of --every {k['every']} "
+                     f"iterations x {k['envs'] * k['unroll']} env steps")
+        if not args.confirm >= 1:
+            ap.error(f"--confirm must be >= 1, got {args.confirm}")
+        k.update(max_env_steps=args.max_env_steps, confirm=args.confirm)
     try:
         alphas = [float(a) for a in args.alphas.split(",")]
     except ValueError:
@@ -191,14 +215,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         res["runs"][label] = {"run_dir": str(Path(d).resolve()), "physics": cfg.physics, "policy_seeds": n,
                               "command": res["command"],
                               "date": res["date"], "devices": res["versions"].get("devices"),
-                              "curves": curves(env, policies, alphas, k, args.seed)}
+                              "curves": curves(env, policies, alphas, k, args.seed, args.tolerance)}
         res["summary"] = summarize(res, args.tolerance)
         write_json(out / "attack_convergence.json", res)  # after every run: a stopped study keeps what it made
     plot(res, out / "attack_convergence.png")
     for a, s in res["summary"].items():
+        own = ", ".join(f"{label} " + (f"{m['own_env_steps']:,}" if m["own_env_steps"] else m["status"])
+                        for label, m in s["methods"].items())
         b = s["budget_env_steps"]
-        print(f"α = {a}: budget {'not reached within the curve' if b is None else f'{b:,} env steps'}; strongest "
-              f"return at the end {s['strongest_mean'][-1]:.3f}", flush=True)
+        chosen = f"{b:,} env steps" if b else f"the longest attack, {s['longest_env_steps']:,} env steps"
+        groups = ", ".join(f"{g} {v:,}" for g, v in s["budgets"].items())
+        print(f"α = {a}: each method's own budget: {own}; budget {chosen} ({groups})", flush=True)
     return res
 
 

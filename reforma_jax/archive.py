@@ -45,6 +45,7 @@ from reforma_jax.store import VERSION, Store, digest
 
 FORMAT = "reforma_jax.units/1"  # a units file's header names it
 POLICIES, UNITS, OTHER = "policies", "units", "other"
+TIMINGS, COMMANDS = "timings.json", "commands.jsonl"  # reproduce's record of its device time
 
 
 class ArchiveError(Exception):
@@ -227,6 +228,43 @@ def _require_dir(path: Path, what: str) -> None:
         raise ArchiveError(f"{path}: {'not a folder' if path.exists() else 'no such folder'} ({what})")
 
 
+def merge_record(run: Path, kept: Path, into: Path) -> None:
+    """Reproduce's record of its device time, of DIR `run` and of the kept-results folder `kept` (either may have
+    none), written into `into` (one of them): each unit's seconds (TIMINGS; `run`'s where both have the unit, as it
+    was seeded from `kept` and may have measured more) and each command's start and end lines (COMMANDS: `kept`'s,
+    then the ones it lacks in their order). Each file is written atomically, and only where it changes."""
+    def read(folder: Path, name: str) -> Any:
+        return _read_json(folder / name) if (folder / name).is_file() else None
+
+    timings = {**(read(kept, TIMINGS) or {}), **(read(run, TIMINGS) or {})}
+    if timings and timings != read(into, TIMINGS):
+        _write_bytes(into / TIMINGS, (json.dumps(timings, indent=1, sort_keys=True) + "\n").encode())
+    lines = [ln for f in (kept, run) if (f / COMMANDS).is_file() for ln in (f / COMMANDS).read_text().splitlines()
+             if ln.strip()]
+    lines = list(dict.fromkeys(lines))  # each line once, first appearance first
+    if lines and (not (into / COMMANDS).is_file() or (into / COMMANDS).read_text() != "\n".join(lines) + "\n"):
+        _write_bytes(into / COMMANDS, ("\n".join(lines) + "\n").encode())
+
+
+def device_seconds(folder: Path) -> dict[str, float]:
+    """The device time of every reproduce command recorded in `folder`'s COMMANDS (what `export` kept): how many
+    commands ended, the sum of their seconds, and the seconds per stage of the finished units (TIMINGS)."""
+    ends = []
+    if (folder / COMMANDS).is_file():
+        for line in (folder / COMMANDS).read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise ArchiveError(f"{folder / COMMANDS}: a line is not JSON ({e.msg})") from None
+            if "seconds" in row:
+                ends.append(float(row["seconds"]))
+    stages: dict[str, float] = {}
+    if (folder / TIMINGS).is_file():
+        for k, v in _read_json(folder / TIMINGS).items():
+            stages[k.split("/", 1)[0]] = stages.get(k.split("/", 1)[0], 0.0) + float(v)
+    return {"commands": len(ends), "seconds": sum(ends), "units_seconds_by_stage": stages}
+
+
 def export(out: Path, folder: Path) -> dict[str, int]:
     """Add the finished work of reproduce's DIR `out` to the kept-results `folder`: its finished runs that `folder`
     lacks, and its store's units that `folder` lacks (a kept one is never replaced). Nothing is written where a
@@ -274,6 +312,8 @@ def export(out: Path, folder: Path) -> dict[str, int]:
     for name, (version, _) in files.items():  # a file whose units all moved (to the file of a run now kept)
         if version == VERSION and name not in groups:
             (folder / UNITS / f"{name}.jsonl").unlink()
+    folder.mkdir(parents=True, exist_ok=True)
+    merge_record(out, folder, into=folder)
     return {"new_runs": len(new), "new_run_bytes": size, "new_units": len(added), **check(folder)}
 
 
@@ -304,6 +344,8 @@ def seed(folder: Path, out: Path) -> dict[str, int]:
             got["stale_units"] += len(path.read_text().splitlines()) - 1
             continue
         got["units"] += sum(store.add(k, u) for k, u in units.items())
+    out.mkdir(parents=True, exist_ok=True)
+    merge_record(out, folder, into=out)  # earlier commands' device time: --dry-run's measured units, the report's total
     return got
 
 
@@ -359,7 +401,9 @@ def main(argv: list[str] | None = None, log: Callable[[str], None] = print) -> i
             log(f"kept in {args.folder}: {c['new_runs']} new run(s) ({_mb(c['new_run_bytes'])}), {c['new_units']} "
                 f"new unit(s); it holds {holds(c)}")
         else:
-            log(f"{args.folder} holds {holds(check(Path(args.folder)))}")
+            t = device_seconds(Path(args.folder))
+            log(f"{args.folder} holds {holds(check(Path(args.folder)))}; {t['commands']} reproduce command(s) "
+                f"recorded, {t['seconds'] / 60:.1f} min of device time")
     except ArchiveError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -1,7 +1,7 @@
 """What the training loop does around its compiled chunks, as callbacks (brax's `progress_fn` style).
 
-The loop (`training.driver._drive`) only runs chunks and stops on Ctrl-C; everything else hangs on it: the metrics log, the
-TensorBoard scalars, the deterministic evaluations, the checkpoints, the progress bar, the learning curve and a
+The loop (`training.driver._drive`) only runs chunks and stops on Ctrl-C; everything else hangs on it: the metrics
+log, the TensorBoard scalars, the deterministic evaluations, the checkpoints, the progress bar, the learning curve and a
 user's own `progress_fn(phase, row)`. Each callback sees the phase's `PhaseLog` (what has been recorded so far) and
 each finished `Chunk`; none of them touches the device except the evaluation and the checkpoint.
 

@@ -4,6 +4,11 @@ A plan of stages over one result store in DIR (`reforma_jax.store`):
 
   train     every method × task × controller, the seeds vmapped in one program per run (DIR/runs/); REFORMA-n
             starts phase 2 from REFORMA's phase 1 (the same program on the same seeds, trained once)
+  budgets   the learned attack's budget per task × controller × α, by SPEC §8's rule on every method's own
+            convergence curve (fresh adversaries against the run's first policy seeds, until the rule holds or to
+            the cap); a unit is one run × α; DIR/tables/attack_budgets.md|json say each method's budget and the
+            chosen one, which the evaluate and fig3 stages attack with (Table IV's rows: curves of their own, in
+            its stage; Fig. 4's picture: the preset's budget)
   evaluate  Tables II–III's 13 conditions on every run; a unit is one policy seed × condition
   tables    Tables II–III (DIR/tables/table2_hover*.md|json|png, table3_gate*…) beside the paper's values
   table4    ROLAH's herd size m × worst-k grid on hover: no disturbance, noiseX, learned α_train
@@ -29,7 +34,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
+import math
 import signal
 import sys
 import threading
@@ -40,8 +47,9 @@ from typing import Any
 
 import numpy as np
 
-from reforma_jax import config, evaluate, methods, paper, runlog
+from reforma_jax import config, convergence, evaluate, methods, paper, runlog
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig, build_config
+from reforma_jax.convergence import Study
 from reforma_jax.rl import attack
 from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.rl.herd import parse_worst_k
@@ -51,10 +59,11 @@ from reforma_jax.stats import sample_std
 from reforma_jax.store import Store, digest, now
 
 TASKS = ("hover", "gate")
-STAGES = ("train", "evaluate", "tables", "table4", "fig3", "fig4", "report")
-# --only also takes a table or figure, which selects the stages it needs (and, for table2/3, its task)
-ONLY = {"table2": ("train", "evaluate", "tables"), "table3": ("train", "evaluate", "tables"),
-        "table4": ("table4",), "fig3": ("train", "fig3"), "fig4": ("train", "fig4")}
+STAGES = ("train", "budgets", "evaluate", "tables", "table4", "fig3", "fig4", "report")
+# --only also takes a table or figure, which selects the stages it needs (and, for table2/3, its task); a stage that
+# attacks with the budgets stage's budgets (evaluate, fig3) always brings it
+ONLY = {"table2": ("train", "budgets", "evaluate", "tables"), "table3": ("train", "budgets", "evaluate", "tables"),
+        "table4": ("table4",), "fig3": ("train", "budgets", "fig3"), "fig4": ("train", "fig4")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,13 +71,16 @@ class Preset:
     """Every knob of a reproduction, as data. `name` is a training preset (`reforma_jax.config.PRESETS`, the one
     table of preset names that `train` and `reproduce` share): every run of the plan trains with its per-seed config,
     the env steps of both phases included (`steps` and `adapt_steps` default to the training preset's). What a
-    reproduction adds is its own: how many seeds per method, the evaluation episodes and attack budget, the ablation
-    grids, and `train_overrides` (tiny: 1-s training episodes)."""
+    reproduction adds is its own: how many seeds per method, the evaluation episodes and attack budget, the
+    convergence study that sets the budget's length per task, controller and α (`study`: the budgets stage; the
+    budget's other fields, adversaries, envs, rounds, are `budget`'s), the ablation grids, and `train_overrides`
+    (tiny: 1-s training episodes)."""
 
     name: str
     seeds: int  # training seeds per method (vmapped in one program per run)
     episodes: int  # evaluation episodes per condition (common random numbers)
     budget: AttackBudget
+    study: Study = Study()  # SPEC §8: 3 policy seeds, a point every 20 iterations, to the rule or 100M env steps
     train_preset: str = ""  # reforma_jax.config preset of every training run ("": `name`)
     steps: int = 0  # phase-1 env steps per seed (0: the training preset's `total_steps`)
     adapt_steps: int = 0  # phase-2 env steps per seed, REFORMA and REFORMA-n (0: the training preset's)
@@ -90,17 +102,22 @@ class Preset:
         object.__setattr__(self, "train_preset", train_preset)
         object.__setattr__(self, "steps", int(self.steps or t["total_steps"]))
         object.__setattr__(self, "adapt_steps", int(self.adapt_steps or t["adapt_steps"]))
+        self.study.points(self.budget)  # a cap that holds fewer than 2 curve points is a clear error here
 
 
 # One entry per training preset, under its name: `--preset cpu` trains the cpu preset's runs (8M + 1M env steps per
 # seed) in `train` and in `reproduce` alike.
 PRESETS = {
     "gpu": Preset("gpu", seeds=10, episodes=1024, budget=attack.CONVERGED_BUDGET),
+    # cpu and tiny: curves on both policy seeds, short enough that the longest attack is the preset's own length
+    # (cpu: 4 points of 5 iterations; tiny: 2 points of 1, the fewest the rule can read)
     "cpu": Preset("cpu", seeds=2, episodes=128,
-                  budget=AttackBudget(seeds=2, iterations=20, envs=256, select_episodes=64, rounds=3), table4_seeds=2),
+                  budget=AttackBudget(seeds=2, iterations=20, envs=256, select_episodes=64, rounds=3),
+                  study=Study(policy_seeds=2, every=5, max_env_steps=4 * 5 * 256 * 32, episodes=32), table4_seeds=2),
     "tiny": Preset("tiny", seeds=2, episodes=8,
                    budget=AttackBudget(seeds=2, iterations=2, envs=16, unroll=8, minibatches=2, select_episodes=8,
                                       rounds=3),
+                   study=Study(policy_seeds=2, every=1, max_env_steps=2 * 16 * 8, episodes=4),
                    train_overrides=(("task.episode_s", 1.0),), table4_grid=((10, "30%"),), table4_seeds=2,
                    fig3_multiples=(0.0, 1.0, 1.5), fig4_levels=(0.0, 0.5, 1.0), fig4_every=20,
                    fig4_episodes=(2, 4)),
@@ -193,6 +210,9 @@ class Context:
     ahead: bool = True  # compile the next unit's programs while one runs (`Unit.prepare`; --ahead)
     physics: str = "rigid"  # what steps the drone in every run (SPEC §12; --physics): "rigid" or "mjx"
     finished_units: int = 0  # units this command finished (`execute`): with the store's puts, whether it moved on
+    # the plan's convergence curves (`plan`): per budget group ("suite": Tables II–III and Fig. 3; "table4"), per
+    # (task, controller, α as the attack sees it) the runs whose own curves set its budget, {label: run dir}
+    curves: dict[str, dict[tuple[str, str, float], dict[str, Path]]] = dataclasses.field(default_factory=dict)
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     counted: set = dataclasses.field(default_factory=set)  # program shapes and (run, condition) units estimated
 
@@ -326,16 +346,15 @@ def fig3_methods() -> tuple[str, ...]:
 
 # --- evaluation units ----------------------------------------------------------------------------------------------
 def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, float]], fixed: tuple[str, ...],
-                   d: Path | None = None) -> tuple[float, float]:
+                   d: Path | None, budget: AttackBudget) -> tuple[float, float]:
     """(seconds, of which compiling): the conditions' run time, plus compiling their programs the first time the plan
-    meets them: one learned attack per policy shape and budget length (`AttackBudget.at`: 40, 220 and 400
+    meets them: one learned attack per policy shape and budget length (`AttackBudget.at`: 40, 260 and 400
     iterations are three programs), the clean evaluation with the first; later runs of that shape reuse them
     (evaluate.evaluation_env).
     A learned condition counts one round of adversaries at its α's budget (`AttackBudget.at`) and, where the budget
     allows further rounds, FURTHER_ROUNDS of that on average. A condition that an earlier unit of the plan evaluates
     on the same run `d` (Fig. 3's α that are Table II's) is one unit of the store: counted once."""
-    r = _rates(ctx)
-    b = ctx.preset.budget
+    r, b = _rates(ctx), budget
     shape = (cfg.task, cfg.controller, cfg.physics, cfg.spec.adaptation, cfg.seeds)
     programs = {(shape, b.at(a).iterations) for _, a in learned}
     new_programs = len(programs - ctx.counted)
@@ -346,13 +365,13 @@ def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, floa
         ctx.counted.update([(d, n) for n in fixed] + [(d, alpha_key(a)) for _, a in learned])
     clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
     c = r["eval_compile"] * new_programs
-    return len(new_fixed) * clean + sum(_attack_estimate(ctx, cfg, a) for a in new_learned) + c, c
+    return len(new_fixed) * clean + sum(_attack_estimate(ctx, cfg, a, b) for a in new_learned) + c, c
 
 
-def _attack_estimate(ctx: Context, cfg: TrainConfig, alpha: float) -> float:
+def _attack_estimate(ctx: Context, cfg: TrainConfig, alpha: float, budget: AttackBudget) -> float:
     """Seconds of one learned condition at α for every seed of `cfg`, compile excluded: one round at α's budget and,
     where the budget allows further rounds, FURTHER_ROUNDS of that."""
-    r, b = _rates(ctx), ctx.preset.budget
+    r, b = _rates(ctx), budget
     rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
     further = 1.0 + (FURTHER_ROUNDS if b.rounds > 1 else 0.0)
     return b.at(alpha).env_steps * b.seeds * cfg.seeds / rate * further
@@ -368,37 +387,47 @@ def _fig4_estimate(ctx: Context, cfg: TrainConfig) -> float:
     return r["eval_compile"] + attack_s + (staircase_steps + calibration_steps) / r["eval"]
 
 
-def _eval_kw(ctx: Context, fixed: tuple[str, ...], learned: list[tuple[str, float]]) -> dict[str, Any]:
-    """The preset's evaluation settings for these conditions (what `evaluate.evaluate_policies`, `pending_units` and
-    `prepare_evaluation` take besides the task and the policies)."""
+def _eval_kw(ctx: Context, fixed: tuple[str, ...], learned: list[tuple[str, float]],
+             budget: AttackBudget) -> dict[str, Any]:
+    """The preset's evaluation settings for these conditions with this attack budget (what
+    `evaluate.evaluate_policies`, `pending_units` and `prepare_evaluation` take besides the task and the policies)."""
     return {"episodes": ctx.preset.episodes, "seed": ctx.preset.eval_seed, "fixed": fixed, "learned": learned,
-            "budget": ctx.preset.budget}
+            "budget": budget}
 
 
-def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: list[tuple[str, float]]) -> bool:
+def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: list[tuple[str, float]],
+                     budget: AttackBudget) -> bool:
     """Whether every unit of these conditions of run `d` is in the store (False while the run is not trained)."""
     if not _finished(d):
         return False
     cfg, policies = evaluate.load_run(d)
     return evaluate.pending_units(cfg.task_config(), policies, Store(ctx.store.root),
-                                  **_eval_kw(ctx, fixed, learned)) == 0
+                                  **_eval_kw(ctx, fixed, learned, budget)) == 0
 
 
 def _evaluate(ctx: Context, cfg: TrainConfig, policies: Any, fixed: tuple[str, ...],
-              learned: list[tuple[str, float]], store: Store, log: Callable[[str], None] = lambda _: None
-              ) -> dict[str, list]:
+              learned: list[tuple[str, float]], store: Store, budget: AttackBudget,
+              log: Callable[[str], None] = lambda _: None) -> dict[str, list]:
     return evaluate.evaluate_policies(cfg.task_config(), policies, log=log, store=store,
-                                      **_eval_kw(ctx, fixed, learned))
+                                      **_eval_kw(ctx, fixed, learned, budget))
 
 
 def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[str, ...],
-              learned: list[tuple[str, float]], stage: str) -> Unit:
+              learned: list[tuple[str, float]], stage: str,
+              budget: Callable[[bool], AttackBudget] | None = None) -> Unit:
+    """`budget(estimate)`: the attack budget of these conditions, asked when the unit is checked or runs (the budgets
+    stage sets it; `estimate`: for the plan's estimate, before its curves exist); default: `suite_budget` of the
+    run's task and controller."""
+    if budget is None:
+        budget = functools.partial(suite_budget, ctx, cfg.task, cfg.controller)
+
     def run(progress: Callable[[float], None]) -> None:
         c, policies = evaluate.load_run(d)
-        kw = _eval_kw(ctx, fixed, learned)
+        b = budget(False)
+        kw = _eval_kw(ctx, fixed, learned, b)
         # each learned condition's expected seconds for the seeds it still lacks (0 where the store has them all)
-        need = [_attack_estimate(ctx, c, a) * evaluate.pending_units(c.task_config(), policies, ctx.store,
-                                                                     **{**kw, "fixed": (), "learned": [(n, a)]})
+        need = [_attack_estimate(ctx, c, a, b) * evaluate.pending_units(c.task_config(), policies, ctx.store,
+                                                                        **{**kw, "fixed": (), "learned": [(n, a)]})
                 / c.seeds for n, a in learned]
         # a command's first work always starts (every command moves on); after a unit or a kept result, only in time
         if learned and need[0] and (ctx.store.puts or ctx.finished_units):
@@ -414,21 +443,22 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
             if done[0] < len(learned):  # after the last one the unit is done: it finishes
                 ctx.check_time(need[done[0]])  # and the next starts only where it is expected to end in time
 
-        _evaluate(ctx, c, policies, fixed, learned, ctx.store, log=after_condition)
+        _evaluate(ctx, c, policies, fixed, learned, ctx.store, b, log=after_condition)
 
     def prepare() -> None:  # a run trained by an earlier unit of the plan (Table IV's next run is not yet)
         if _finished(d):
             c, policies = evaluate.load_run(d)
-            evaluate.prepare_evaluation(c.task_config(), policies, **_eval_kw(ctx, fixed, learned))
+            evaluate.prepare_evaluation(c.task_config(), policies, **_eval_kw(ctx, fixed, learned, budget(False)))
 
     def speculate(wanted: Callable[[], bool]) -> None:
         if _finished(d):
             c, policies = evaluate.load_run(d)
-            evaluate.prepare_further_rounds(c.task_config(), policies, wanted, **_eval_kw(ctx, fixed, learned))
+            evaluate.prepare_further_rounds(c.task_config(), policies, wanted,
+                                            **_eval_kw(ctx, fixed, learned, budget(False)))
 
-    t, c = _eval_estimate(ctx, cfg, learned, fixed, d)
-    return Unit(stage, label, t, lambda: _conditions_done(ctx, d, fixed, learned), run, prepare=prepare,
-                speculate=speculate, compile=c)
+    t, c = _eval_estimate(ctx, cfg, learned, fixed, d, budget(True))
+    return Unit(stage, label, t, lambda: _conditions_done(ctx, d, fixed, learned, budget(False)), run,
+                prepare=prepare, speculate=speculate, compile=c)
 
 
 def suite_conditions() -> tuple[tuple[str, ...], list[tuple[str, float]]]:
@@ -444,6 +474,155 @@ def fig3_conditions(p: Preset) -> tuple[tuple[str, ...], list[tuple[str, float]]
 def table4_config(ctx: Context, m: int, k: str) -> TrainConfig:
     return train_config(ctx.preset, "hover", "rolah", ctx.controllers[0], physics=ctx.physics, herd_size=m,
                         worst_k=k, seeds=ctx.preset.table4_seeds)
+
+
+# --- the attack's budgets (SPEC §8: each method's own convergence curve) -------------------------------------------
+@functools.lru_cache(maxsize=2)
+def _loaded(d: str, stamp: int) -> tuple[TrainConfig, Any]:
+    """`evaluate.load_run`, kept for the units that follow (a run's curves at every α are consecutive units);
+    `stamp`: its summary's mtime, so a run trained again is read again."""
+    return evaluate.load_run(d)
+
+
+def _load(d: Path) -> tuple[TrainConfig, Any]:
+    return _loaded(str(d), RunDir(d).summary.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=256)
+def _run_prints(d: str, stamp: int) -> tuple[TrainConfig, tuple[str, ...], int]:
+    """A finished run's config, its policies' fingerprints [S] and the history they read (`stamp` as `_loaded`'s)."""
+    from reforma_jax.policy import fingerprint
+    from reforma_jax.treeutil import index
+
+    cfg, policies = _loaded(d, stamp)
+    prints = tuple(fingerprint(index(policies, i)) for i in range(evaluate.seed_count(policies)))
+    return cfg, prints, policies.history_len
+
+
+def curve_key(ctx: Context, d: Path, alpha: float) -> dict[str, Any]:
+    """The result-store key of run `d`'s convergence curve at α: the attacked policies (the run's first
+    `study.policy_seeds`), the evaluation env (its physics included), the simulator's version, α as the attack sees
+    it, the adversaries' settings and the study's (its cap and stop rule: they set where the curve ends)."""
+    cfg, prints, history_len = _run_prints(str(d), RunDir(d).summary.stat().st_mtime_ns)
+    b, st = ctx.preset.budget, ctx.preset.study
+    ps = list(prints[:st.policy_seeds])
+    return {"kind": "attack_curve", "sim_version": SIM_VERSION,
+            "task": dataclasses.asdict(evaluate.evaluation_env(cfg.task_config(), history_len).cfg),
+            "policy": ps[0],  # the run's first policy: the kept-results archive files the unit with its run
+            "policies": ps, "alpha": alpha_key(alpha),
+            "attack": {"seeds": b.seeds, "envs": b.envs, "unroll": b.unroll, "minibatches": b.minibatches},
+            "study": {**st.as_dict(), "points": st.points(b)}}
+
+
+def _curve(ctx: Context, d: Path, alpha: float) -> dict[str, Any] | None:
+    """Run `d`'s kept curve at α (`convergence.curves`' value for one α), None while it is not kept."""
+    return ctx.store.get(curve_key(ctx, d, alpha)) if _finished(d) else None
+
+
+def _curve_estimate(ctx: Context, cfg: TrainConfig, alpha: float) -> tuple[float, float]:
+    """(seconds, of which compiling) of a curve at α: its adversaries trained to `confirm` × the preset's budget at α
+    (a prior: where the rule is met is known once the curve has run), within the cap; one evaluation per point; one
+    program per policy shape (every α shares it)."""
+    r, b, st = _rates(ctx), ctx.preset.budget, ctx.preset.study
+    points = min(st.points(b), max(2, math.ceil(st.confirm * b.at(alpha).iterations / st.every)))
+    n = min(st.policy_seeds, cfg.seeds)
+    rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
+    train = points * st.every * b.envs * b.unroll * b.seeds * n / rate
+    score = points * st.episodes * cfg.task_config().max_steps * b.seeds * n / r["eval"]
+    shape = ("curve", cfg.task, cfg.controller, cfg.physics, cfg.spec.adaptation, n)
+    c = 0.0 if shape in ctx.counted else r["eval_compile"]
+    ctx.counted.add(shape)
+    return train + score + c, c
+
+
+def curve_unit(ctx: Context, cfg: TrainConfig, d: Path, alpha: float, label: str, stage: str = "budgets") -> Unit:
+    """Run `d`'s convergence curve at α: fresh adversaries against its first `study.policy_seeds` policies, a point
+    every `study.every` iterations, until the rule has held from its budget to `study.confirm` × it or to the cap
+    (`convergence.curves`), kept in the store."""
+    b, st = ctx.preset.budget, ctx.preset.study
+    once = (d, "curve", alpha_key(alpha))  # a curve another stage's unit also runs (Table IV's ROLAH row): once
+    t, c = (0.0, 0.0) if once in ctx.counted else _curve_estimate(ctx, cfg, alpha)
+    ctx.counted.add(once)
+
+    def run(progress: Callable[[float], None]) -> None:
+        import jax
+
+        from reforma_jax.treeutil import index
+
+        if ctx.store.puts or ctx.finished_units:  # a command's first work always starts (every command moves on)
+            ctx.check_time(t)
+        rc, policies = _load(d)
+        policies = index(policies, np.arange(min(st.policy_seeds, evaluate.seed_count(policies))))
+        env = evaluate.evaluation_env(rc.task_config(), policies.history_len)
+        got = convergence.curves(env, policies, [alpha], b, every=st.every, points=st.points(b), episodes=st.episodes,
+                                 seed=st.seed, stop=(st.tolerance, st.confirm))
+        ctx.store.put(curve_key(ctx, d, alpha), got[f"{alpha:g}"], {"devices": [x.device_kind for x in jax.devices()]})
+
+    return Unit(stage, label, t, lambda: _curve(ctx, d, alpha) is not None, run, compile=c)
+
+
+def group_budgets(ctx: Context, group: str, task: str | None = None,
+                  controller: str | None = None) -> dict[tuple[str, str, float], dict[str, Any]]:
+    """`convergence.budgets_from_curves` over the kept curves of a budget group of the plan (`Context.curves`), its
+    (task, controller) only where given: per (task, controller, α) each method's own budget and the largest. A
+    method whose curve is not kept counts as having none (the longest attack)."""
+    b, st = ctx.preset.budget, ctx.preset.study
+    curves = {k: {m: _curve(ctx, d, k[2]) for m, d in members.items()}
+              for k, members in ctx.curves.get(group, {}).items()
+              if task is None or k[:2] == (task, controller)}
+    return convergence.budgets_from_curves(curves, st.tolerance, st.longest(b) * b.envs * b.unroll,
+                                           min_policy_seeds=st.policy_seeds)
+
+
+def _budget_of(ctx: Context, got: dict[tuple[str, str, float], dict[str, Any]], estimate: bool) -> AttackBudget:
+    """The preset's budget with the group's iterations per α, and the longest attack at every other α; `estimate`:
+    an α whose curves are not all kept yet takes the preset's own (the plan's prior)."""
+    b, st = ctx.preset.budget, ctx.preset.study
+    per_iter = b.envs * b.unroll
+    per_alpha = []
+    for (_, _, alpha), g in got.items():
+        missing = any(m["status"] == "no curve" for m in g["methods"].values())
+        per_alpha.append((alpha, b.at(alpha).iterations if estimate and missing else g["budget_env_steps"] // per_iter))
+    return dataclasses.replace(b, iterations=st.longest(b), per_alpha=tuple(per_alpha))
+
+
+def suite_budget(ctx: Context, task: str, controller: str, estimate: bool = False) -> AttackBudget:
+    """The learned attack's budget for Tables II–III and Fig. 3 on (task, controller): per α, the largest of the
+    own budgets of the methods whose curves the plan runs there (`group_budgets`); the longest attack at an α the
+    plan runs no curve for."""
+    return _budget_of(ctx, group_budgets(ctx, "suite", task, controller), estimate)
+
+
+def table4_budget(ctx: Context, estimate: bool = False) -> AttackBudget:
+    """Table IV's budget: at α_train the largest own budget of its rows (each herd size m × worst-k is a run with a
+    curve of its own), so that every row is attacked alike."""
+    return _budget_of(ctx, group_budgets(ctx, "table4"), estimate)
+
+
+def add_curve(ctx: Context, group: str, task: str, controller: str, alpha: float, label: str, d: Path) -> None:
+    """Enter run `d`'s curve at α (as `label`) into a budget group of the plan."""
+    ctx.curves.setdefault(group, {}).setdefault((task, controller, alpha_key(alpha)), {})[label] = d
+
+
+def write_attack_budgets(ctx: Context) -> dict[str, Any]:
+    """DIR/tables/attack_budgets.json and .md: per (task, controller, α) of Tables II–III and Fig. 3, each method's
+    own budget (or why it is the longest attack) and the chosen one."""
+    b, st = ctx.preset.budget, ctx.preset.study
+    per_iter, longest = b.envs * b.unroll, st.longest(b) * b.envs * b.unroll
+    got = group_budgets(ctx, "suite")
+    rows = [{"task": t, "controller": c, "alpha": float(f"{a:.6g}"), "alpha_key": a,
+             "alpha_x_train": float(f"{a / ALPHA_TRAIN:.6g}"), **g,
+             "iterations": g["budget_env_steps"] // per_iter} for (t, c, a), g in sorted(got.items())]
+    res = {"artifact": "attack_budgets", "rule": convergence.RULE, "study": st.as_dict(),
+           "attack": {"seeds": b.seeds, "envs": b.envs, "unroll": b.unroll, "minibatches": b.minibatches},
+           "env_steps_per_iteration": per_iter, "longest_env_steps": longest, "longest_iterations": st.longest(b),
+           "budgets": rows, "provenance": _provenance(ctx, "attack_budgets")}
+    out = ctx.out / "tables"
+    out.mkdir(parents=True, exist_ok=True)
+    runlog.write_json(out / "attack_budgets.json", res)
+    md = convergence.budgets_md(rows, per_iter, longest, st.policy_seeds)
+    (out / "attack_budgets.md").write_text(f"# The learned attack's budgets (SPEC §8)\n\n{md}")
+    return res
 
 
 # --- the plan ------------------------------------------------------------------------------------------------------
@@ -470,6 +649,25 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
         units += [train_unit(ctx, cfg, twin=t if (t := twin_dir(ctx, cfg)) in planned else None,
                              **(fig4 if d == fig4_run else {}))
                   for cfg, d in needed.values()]
+    # the curves that set the budgets (SPEC §8): every run that Tables II–III and Fig. 3 attack, at each α it is
+    # attacked at; a (task, controller, α)'s budget is the largest of those runs' own
+    ctx.curves.clear()
+    curved: dict[tuple[Path, float], tuple[TrainConfig, str]] = {}  # (run, α) → its config and unit name
+    if "evaluate" in stages or stages == ("budgets", "report"):  # --only budgets: the tables' curves
+        for (c, t, m), (cfg, d) in runs.items():
+            for _, a in learned:
+                add_curve(ctx, "suite", t, c, a, m, d)
+                curved.setdefault((d, alpha_key(a)), (cfg, f"{c}-{t}-{m}@{a:g}"))
+    if "fig3" in stages:
+        for t in ctx.tasks:
+            for m in fig3_methods():
+                cfg, d = run_of(ctx, c0, t, m)
+                for _, a in fig3_conditions(ctx.preset)[1]:
+                    add_curve(ctx, "suite", t, c0, a, m, d)
+                    curved.setdefault((d, alpha_key(a)), (cfg, f"{c0}-{t}-{m}@{a:g}"))
+    if "budgets" in stages:
+        units += [curve_unit(ctx, cfg, d, a, name) for (d, a), (cfg, name) in curved.items()]
+        units.append(derived("budgets", "attack_budgets", lambda: write_attack_budgets(ctx)))
     if "evaluate" in stages:
         units += [eval_unit(ctx, cfg, d, f"{'-'.join(k)}", fixed, learned, "evaluate") for k, (cfg, d) in runs.items()]
     if "tables" in stages:
@@ -477,12 +675,17 @@ def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
             for t in ctx.tasks:
                 units.append(derived("tables", paper.table_name(t, c), lambda c=c, t=t: write_suite_table(ctx, c, t)))
     if "table4" in stages:
-        for m, k in ctx.preset.table4_grid:
-            cfg = table4_config(ctx, m, k)
-            if run_dir(ctx, cfg) not in planned:  # else it is a run of the train stage (Table II's ROLAH run)
-                units.append(train_unit(ctx, cfg, stage="table4"))
-            units.append(eval_unit(ctx, cfg, run_dir(ctx, cfg), run_label(cfg) + "-eval", ("none", "noiseX"),
-                                   [("learned1x", ALPHA_TRAIN)], "table4"))
+        # every row trained, then every row's curve at α_train (Table II's ROLAH row: its unit, found), then each
+        # row evaluated at the budget of them all
+        grid = [table4_config(ctx, m, k) for m, k in ctx.preset.table4_grid]
+        units += [train_unit(ctx, cfg, stage="table4") for cfg in grid
+                  if run_dir(ctx, cfg) not in planned]  # else a run of the train stage (Table II's ROLAH run)
+        for cfg in grid:
+            add_curve(ctx, "table4", "hover", cfg.controller, ALPHA_TRAIN, run_label(cfg), run_dir(ctx, cfg))
+            units.append(curve_unit(ctx, cfg, run_dir(ctx, cfg), ALPHA_TRAIN, run_label(cfg) + "-curve", "table4"))
+        units += [eval_unit(ctx, cfg, run_dir(ctx, cfg), run_label(cfg) + "-eval", ("none", "noiseX"),
+                            [("learned1x", ALPHA_TRAIN)], "table4", budget=functools.partial(table4_budget, ctx))
+                  for cfg in grid]
         units.append(derived("table4", "table4_hover", lambda: write_table4(ctx)))
     if "fig3" in stages:
         f_fixed, f_learned = fig3_conditions(ctx.preset)
@@ -514,14 +717,16 @@ def _provenance(ctx: Context, what: str, **extra: Any) -> dict[str, Any]:
 def write_suite_table(ctx: Context, controller: str, task: str) -> dict[str, Any]:
     runs = table_runs(ctx)
     dirs = [runs[(controller, task, m)][1] for m in ctx.methods]
+    budget = suite_budget(ctx, task, controller)
     res = evaluate.evaluate_runs(dirs, episodes=ctx.preset.episodes, seed=ctx.preset.eval_seed,
-                                 budget=ctx.preset.budget, log=lambda *_: None, store=ctx.store)
+                                 budget=budget, log=lambda *_: None, store=ctx.store)
     cfg = runs[(controller, task, ctx.methods[0])][0]
     header = (f"{cfg.physics} physics (simulator version {SIM_VERSION}); {cfg.seeds} seeds per method (vmapped), "
               f"{cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter:,} env steps per seed "
               f"({ctx.preset.train_preset} preset; REFORMA / REFORMA-n: + "
               f"{ctx.preset.adapt_steps:,} in phase 2); {res['episodes']} evaluation episodes (common random "
-              f"numbers); learned adversary: {paper.budget_text(ctx.preset.budget.as_dict())}; "
+              f"numbers); learned adversary: {paper.budget_text(budget.as_dict())}, by SPEC §8's rule on every "
+              "method's own convergence curve (attack_budgets.md); "
               f"α_train = {ALPHA_TRAIN}. Rows marked (paper) are the paper's; its learned rows and category are at "
               "its literal α = 0.005 / 0.01 / 0.015 (ours: the α_train multiples; the literal α are the `learned@` "
               "columns).")
@@ -532,12 +737,13 @@ def write_suite_table(ctx: Context, controller: str, task: str) -> dict[str, Any
 
 def write_table4(ctx: Context) -> dict[str, Any]:
     p = ctx.preset
+    budget = table4_budget(ctx)
     configs = []
     for m, k in p.table4_grid:
         cfg = table4_config(ctx, m, k)
         d = run_dir(ctx, cfg)
         c, policies = evaluate.load_run(d)
-        per = _evaluate(ctx, c, policies, ("none", "noiseX"), [("learned1x", ALPHA_TRAIN)], ctx.store)
+        per = _evaluate(ctx, c, policies, ("none", "noiseX"), [("learned1x", ALPHA_TRAIN)], ctx.store, budget)
         summ = evaluate.summarize(per, ["learned1x"])
         configs.append({"herd_size": m, "worst_k": k, "k": cfg.worst_k, "num_envs": cfg.num_envs,
                         "run_dir": str(d), "conditions": summ["conditions"],
@@ -547,7 +753,11 @@ def write_table4(ctx: Context) -> dict[str, Any]:
                                            "preset": p.train_preset, "seeds": p.table4_seeds, "steps": p.steps,
                                            "episodes": p.episodes, "eval_seed": p.eval_seed,
                                            "alpha_train": ALPHA_TRAIN,
-                                           "attack_budget": p.budget.at(ALPHA_TRAIN).as_dict()},
+                                           "attack_budget": budget.at(ALPHA_TRAIN).as_dict(),
+                                           # each row's own budget at α_train (SPEC §8), the largest of them counts
+                                           "attack_budget_rows": [
+                                               {"task": t, "controller": c, "alpha": a, **g}
+                                               for (t, c, a), g in group_budgets(ctx, "table4").items()]},
            "configs": configs, "skipped": [],
            "paper": [{"herd_size": m, "worst_k": k, **dict(zip(paper.TABLE4_CONDITIONS, v, strict=True))}
                      for (m, k), v in paper.TABLE4_PAPER.items()], "provenance": _provenance(ctx, "table4_hover")}
@@ -562,16 +772,20 @@ def write_fig3(ctx: Context) -> dict[str, Any]:
     p = ctx.preset
     f_fixed, f_learned = fig3_conditions(p)
     alphas = [round(m * ALPHA_TRAIN, 6) for m in p.fig3_multiples]
+    first = suite_budget(ctx, ctx.tasks[0], ctx.controllers[0])
     res = {"figure": "fig3", "settings": {"alphas": alphas, "alpha_train": ALPHA_TRAIN,
                                           "train_range": [0.0, 1.2 * ALPHA_TRAIN], "episodes": p.episodes,
-                                          "eval_seed": p.eval_seed, "attack_budget": p.budget.as_dict()},
+                                          "eval_seed": p.eval_seed,
+                                          # the first task's (each task's own: tasks.<task>.attack_budget)
+                                          "attack_budget": first.as_dict()},
            "tasks": {}, "skipped": [], "provenance": _provenance(ctx, "fig3_alpha_sweep")}
     for t in ctx.tasks:
-        entry = {"runs": {}}
+        budget = suite_budget(ctx, t, ctx.controllers[0])
+        entry = {"runs": {}, "attack_budget": budget.as_dict()}
         for m in fig3_methods():
             d = run_of(ctx, ctx.controllers[0], t, m)[1]
             c, policies = evaluate.load_run(d)
-            per = _evaluate(ctx, c, policies, f_fixed, f_learned, ctx.store)
+            per = _evaluate(ctx, c, policies, f_fixed, f_learned, ctx.store, budget)
             names = ["none" if a == 0 else f"learned@{a:g}" for a in alphas]
             ps = np.array([per[n] for n in names])  # [alphas, seeds]
             entry["runs"][m] = {"run_dir": str(d), "seeds": ps.shape[1], "conditions": names,
@@ -649,7 +863,7 @@ def write_report(ctx: Context) -> None:
              f"{', '.join(runlog.versions()['devices'])}.", ""]
     for f in sorted((ctx.out / "tables").glob("table[23]_*.md")):
         lines += [f.read_text(), f"![{f.stem}](tables/{f.stem}.png)", ""]
-    for name in ("tables/table4_hover.md", "figures/fig3_alpha_sweep.md"):
+    for name in ("tables/attack_budgets.md", "tables/table4_hover.md", "figures/fig3_alpha_sweep.md"):
         if (ctx.out / name).is_file():
             lines += [(ctx.out / name).read_text(), ""]
     for png in ("figures/fig3_alpha_sweep.png", "figures/fig4_latent_gate.png"):
@@ -824,6 +1038,8 @@ def _stages(only: str | None) -> tuple[tuple[str, ...], tuple[str, ...] | None]:
         else:
             valid = ", ".join(dict.fromkeys((*STAGES, *ONLY)))  # fig3 / fig4 are both: each named once
             raise ValueError(f"--only: unknown stage or artifact {item!r}; valid: {valid}")
+    if {"evaluate", "fig3"} & set(stages):  # they attack with the budgets stage's budgets
+        stages.append("budgets")
     return tuple(s for s in STAGES if s in stages or s == "report"), tuple(sorted(tasks)) or None
 
 

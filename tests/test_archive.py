@@ -48,8 +48,8 @@ def test_the_export_keeps_policies_and_units_compactly_and_once(kept):
                      "versions.json"]  # no checkpoints, metrics or curves
     assert sorted(p.name for p in (repo / "units").iterdir()) == [f"{run}.jsonl"]
     held = archive.check(repo)
-    assert held == {**held, "runs": 1, "current_runs": 1, "policies": 2, "units": 26}  # 7 fixed + 6 learned, × 2
-    assert held["policy_bytes"] < 12_000 and held["unit_bytes"] < 12_000  # tiny MLPs (16, 16); one line a unit
+    assert held == {**held, "runs": 1, "current_runs": 1, "policies": 2, "units": 32}  # 13 conditions × 2, 6 curves
+    assert held["policy_bytes"] < 12_000 and held["unit_bytes"] < 20_000  # tiny MLPs (16, 16); one line a unit
     # the units are the store's, each under the digest of its determinants
     assert set(archive.read_units(repo / "units" / f"{run}.jsonl")[1]) == {p.stem for p in (out / "store").rglob(
         "*.json")}
@@ -69,7 +69,7 @@ def test_a_fresh_dir_finds_every_kept_run_and_unit(kept, tmp_path, capsys):
     capsys.readouterr()
     assert reproduce.main(["--out", str(fresh), "--kept", str(repo), *ARGS]) == 0
     text = capsys.readouterr().out
-    assert f"kept results {repo}: 1 run(s) and 26 unit(s) copied" in text
+    assert f"kept results {repo}: 1 run(s) and 32 unit(s) copied" in text
     assert _plan_rows(text)["train"] == (1, 0) and _plan_rows(text)["evaluate"] == (1, 0)
     assert re.search(r": 0 unit\(s\) computed, 0 new result\(s\) kept, [1-9]\d* found in the store", text), text
     assert not (fresh / "runs" / run / "checkpoints").exists()  # the table was evaluated from the kept policies
@@ -77,10 +77,23 @@ def test_a_fresh_dir_finds_every_kept_run_and_unit(kept, tmp_path, capsys):
     first = json.loads((out / "tables" / "table2_hover.json").read_text())
     assert [r["conditions"]["none"]["per_seed"] for r in table["runs"]] == \
         [r["conditions"]["none"]["per_seed"] for r in first["runs"]]
+    # the device time of both commands is kept: the first's (exported with its work) and this one's (exported now)
+    first_time = archive.device_seconds(repo)
+    assert first_time["commands"] == 1 and first_time["seconds"] > 0 and first_time["units_seconds_by_stage"]
+    assert (fresh / "commands.jsonl").read_text().startswith((repo / "commands.jsonl").read_text())
+    both = tmp_path / "repo_copy"
+    shutil.copytree(repo, both)
+    assert archive.main(["export", str(fresh), str(both)], log=lambda _: None) == 0
+    again = archive.device_seconds(both)
+    assert again["commands"] == 2 and again["seconds"] > first_time["seconds"]
+    assert again["units_seconds_by_stage"] == first_time["units_seconds_by_stage"]  # nothing was computed again
 
     before = _snapshot(repo)
     assert archive.main(["export", str(fresh), str(repo)], log=lambda _: None) == 0
-    assert _snapshot(repo) == before
+    after = _snapshot(repo)  # the kept work is unchanged; the record gains this command
+    assert {k: v for k, v in after.items() if k != "commands.jsonl"} == \
+        {k: v for k, v in before.items() if k != "commands.jsonl"}
+    assert archive.device_seconds(repo)["commands"] == 2
 
 
 def test_what_is_not_current_computes_again(kept, tmp_path, capsys):
@@ -107,7 +120,7 @@ def test_what_is_not_current_computes_again(kept, tmp_path, capsys):
     head = json.loads(lines[0])
     units.write_text("\n".join([json.dumps({**head, "store_version": head["store_version"] + 1}), *lines[1:]]) + "\n")
     text, rows = plan(other)
-    assert "1 run(s) and 0 unit(s) copied" in text and "26 unit(s)" in text
+    assert "1 run(s) and 0 unit(s) copied" in text and "32 unit(s)" in text
     assert rows["train"] == (1, 0) and rows["evaluate"] == (1, 1)  # the run is found, its units are not
 
     # the same run as an older simulator version made it: its name is its config's digest, and it is not used
@@ -118,7 +131,7 @@ def test_what_is_not_current_computes_again(kept, tmp_path, capsys):
     (other / "policies" / run).rename(old)
     (old / "config.json").write_text(json.dumps(cfg))
     text, rows = plan(other)
-    assert "0 run(s) and 0 unit(s) copied" in text and "1 run(s), 26 unit(s)" in text
+    assert "0 run(s) and 0 unit(s) copied" in text and "1 run(s), 32 unit(s)" in text
     assert rows["train"] == (1, 1)
 
 
@@ -127,7 +140,7 @@ def test_a_kept_run_is_evaluated_from_its_policies(kept, tmp_path):
     in a store seeded from the kept results (nothing computed)."""
     out, repo, run = kept
     got = archive.seed(repo, tmp_path)
-    assert got == {"runs": 1, "units": 26, "stale_runs": 0, "stale_units": 0}
+    assert got == {"runs": 1, "units": 32, "stale_runs": 0, "stale_units": 0}
     store = tmp_path / "store"
     before = _snapshot(store)
     res = tmp_path / "eval.json"
@@ -179,7 +192,7 @@ def test_bad_input_is_named_in_one_line(kept, tmp_path, capsys, case):
         argv, named = ["check", str(other)], f"{other / 'units' / 'notes.jsonl'} is not a units file"
     elif case == "cut line":
         units.write_text(units.read_text()[:-40])
-        argv, named = ["check", str(other)], f"{units}:27:"
+        argv, named = ["check", str(other)], f"{units}:33:"
     elif case == "damaged policy":
         p = other / "policies" / run / "policy_seed1.msgpack"
         p.write_bytes(p.read_bytes()[:-100] + bytes(100))

@@ -18,6 +18,7 @@ from reforma_jax.rl import attack
 
 ROOT = Path(__file__).resolve().parents[1]
 MODULES = ("reforma_jax.train", "reforma_jax.evaluate", "reforma_jax.reproduce", "reforma_jax.render")
+TOOLS = ("reforma_jax.archive",)  # commands that read no run's method (no --import)
 SCRIPTS = tuple(sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "experiments").glob("*.py")))
 SECTIONS = ("positional arguments:", "options:", "optional arguments:")  # argparse's headings (3.10+: options)
 
@@ -91,7 +92,7 @@ print(json.dumps(codes))
 
 def help_of_every_cli(tmp: Path) -> dict[str, tuple[int, str]]:
     """{CLI module or script: (exit code, what --help printed)}."""
-    jobs = [*MODULES, *SCRIPTS]
+    jobs = [*MODULES, *TOOLS, *SCRIPTS]
     p = subprocess.run([sys.executable, "-c", DRIVER, json.dumps(jobs), str(tmp)], cwd=ROOT, env=_env(),
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]

@@ -197,7 +197,7 @@ def test_more_adversaries_where_their_spread_exceeds_the_limit():
     env, policies, one, score, select = _tiny_attack()
     roots = jax.random.split(jax.random.PRNGKey(3), 2)
     base = attack.learned_attack(env, policies, 0.5, one, roots, score, select)
-    spread = np.std(np.asarray(base.selection), axis=1)
+    spread = np.std(np.asarray(base.selection), axis=1, ddof=1)  # the sample std, as the rule reads it
     assert spread.min() > 0  # untrained adversaries differ: the limits below split the two policies
     program = attack.make_learned_attack(env, dataclasses.replace(one, rounds=3), 8, 8)  # one program per shape
     before = program.cache_size()

@@ -62,8 +62,10 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
     assert "| stage | units finished |" in report
     timings = json.loads((paper_dir / "timings.json").read_text())
     # Table IV's tiny row is Table II's ROLAH run and its conditions a subset of the suite's, and Fig. 3's tiny α
-    # (1 and 1.5 × α_train) are the suite's learned conditions (a unit is its α): found, not computed
-    assert {k.split("/")[0] for k in timings} == {"train", "evaluate"}
+    # (1 and 1.5 × α_train) are the suite's learned conditions (a unit is its α): found, not computed; so are their
+    # curves, which the budgets stage runs
+    assert {k.split("/")[0] for k in timings} == {"train", "budgets", "evaluate"}
+    assert "# The learned attack's budgets (SPEC §8)" in report
 
     assert reproduce.main(["--out", str(paper_dir), *ARGS]) == 0
     out = capsys.readouterr().out
@@ -87,11 +89,63 @@ def test_reforma_n_starts_phase_2_from_reforma_s_phase_1(paper_dir):
 def test_dry_run_and_only(paper_dir, tmp_path, capsys):
     assert reproduce.main(["--out", str(tmp_path / "fresh"), "--dry-run", "--only", "table2", *ARGS]) == 0
     out = capsys.readouterr().out
-    assert "| train |" in out and "| evaluate |" in out and "| table4 |" not in out
+    assert "| train |" in out and "| budgets |" in out and "| evaluate |" in out and "| table4 |" not in out
     assert not (tmp_path / "fresh" / "runs").exists()  # a dry run makes nothing
     # the finished directory's plan reads its measured times: nothing left to do
     assert reproduce.main(["--out", str(paper_dir), "--dry-run", *ARGS]) == 0
     assert re.search(r"\| all \| \d+ \| \| 0 \(0\.0 min\)", capsys.readouterr().out)
+
+
+def _tiny_context(out, preset=None):
+    return reproduce.Context(out=out, preset=preset or reproduce.PRESETS["tiny"], controllers=("parity",),
+                             tasks=("hover",), store=reproduce.Store(out / "store"), methods=METHODS, backend="cpu")
+
+
+def test_the_budgets_stage_sets_the_evaluation_s_budget_from_each_method_s_curve(paper_dir):
+    """The budgets stage: a curve per run × α of the run's own policies, kept in the store under its determinants;
+    DIR/tables/attack_budgets.* per (task, controller, α): each method's own budget and the largest; the evaluate
+    stage's units key on that budget, so a changed study (another cap) leaves both to be computed again."""
+    from reforma_jax import convergence
+    from reforma_jax.rl.attack import alpha_key
+
+    res = json.loads((paper_dir / "tables" / "attack_budgets.json").read_text())
+    _, learned = reproduce.suite_conditions()
+    assert sorted(r["alpha_key"] for r in res["budgets"]) == sorted(alpha_key(a) for _, a in learned)
+    assert sorted(r["alpha"] for r in res["budgets"]) == sorted(a for _, a in learned)
+    study, per_iter = reproduce.PRESETS["tiny"].study, res["env_steps_per_iteration"]
+    for r in res["budgets"]:
+        assert (r["task"], r["controller"], set(r["methods"])) == ("hover", "parity", set(METHODS))
+        assert r["budget_env_steps"] == max(m["budget_env_steps"] for m in r["methods"].values())
+        assert all(m["policy_seeds"] == study.policy_seeds for m in r["methods"].values())
+        assert r["iterations"] * per_iter == r["budget_env_steps"] <= res["longest_env_steps"]
+    md = (paper_dir / "tables" / "attack_budgets.md").read_text()
+    assert md.count("| hover | parity |") == len(learned) and convergence.RULE in md
+
+    ctx = _tiny_context(paper_dir)
+    units = reproduce.plan(ctx, reproduce.STAGES)
+    curves = [u for u in units if u.stage == "budgets" and not u.derived]
+    assert len(curves) == len(METHODS) * len(learned) and all(u.done() for u in curves)
+    kept = [u for u in ctx.store.units() if u["key"]["kind"] == "attack_curve"]
+    assert len(kept) == len(curves)
+    for u in kept:  # keyed by the run's first policies (the first files it with its run in an archive), α, settings
+        assert u["key"]["policies"][0] == u["key"]["policy"] and len(u["key"]["policies"]) == study.policy_seeds
+        assert u["key"]["study"]["points"] == study.points(ctx.preset.budget) >= len(u["value"]["env_steps"])
+    # the file is the pure rule on the kept curves
+    got = reproduce.group_budgets(ctx, "suite")
+    assert [g["budget_env_steps"] for _, g in sorted(got.items())] == [r["budget_env_steps"] for r in res["budgets"]]
+    budget = reproduce.suite_budget(ctx, "hover", "parity")
+    learned_units = [u for u in ctx.store.units()
+                     if u["key"]["kind"] == "evaluation" and u["key"]["condition"] == "learned"]
+    assert learned_units and all(u["key"]["budget"] == budget.at(u["key"]["alpha"]).as_dict() for u in learned_units)
+
+    other = dataclasses.replace(ctx.preset, study=dataclasses.replace(study, max_env_steps=3 * per_iter))
+    ctx2 = _tiny_context(paper_dir, other)
+    units2 = reproduce.plan(ctx2, reproduce.STAGES)
+    assert not any(u.done() for u in units2 if u.stage == "budgets" and not u.derived)  # the curves' keys changed
+    # without its curves the budget is the longest attack, now 3 iterations: every learned unit is keyed anew
+    assert reproduce.suite_budget(ctx2, "hover", "parity").at(0.4).iterations == 3
+    assert not any(u.done() for u in units2 if u.stage == "evaluate")
+    assert all(u.done() for u in units if u.stage == "evaluate")
 
 
 @pytest.mark.parametrize("argv, message", [

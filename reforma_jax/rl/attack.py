@@ -19,6 +19,7 @@ from reforma_jax import prng, tasks, xla_cache
 from reforma_jax.rl import deploy, herd, networks, ppo, rollout
 from reforma_jax.rl.networks import ACParams
 from reforma_jax.sim.params import PRIV_DIM
+from reforma_jax.stats import sample_std
 from reforma_jax.treeutil import index, stack
 
 
@@ -135,19 +136,22 @@ class AttackBudget:
         return {**d, "env_steps_per_adversary": self.env_steps}
 
 
-# The evaluation budget, from the committed convergence studies (SPEC §8's rule, `budget_from_curve`; 3 fresh
-# adversaries against 2 policy seeds of each method studied, parity controller, 2048 envs × 32 steps per iteration,
-# to 26.2M env steps; where several studies measured one α, the longest need; tests/test_attack_budget.py checks
-# these numbers against the files):
-# - attack_convergence_long.json (hover; PPO, ROLAH, REFORMA; α_train and 1.5 α_train): at 0.6 the rule holds from
-#   220 iterations (14.4M env steps); at α_train = 0.4 it does not hold within the 400 iterations trained (the last
-#   quarter still lowers the return by 0.008);
-# - attack_convergence_alphas.json (hover; 0.5 α_train and the paper's literal α): at 0.005, 0.01 and 0.015 the curve
-#   is flat from its first points, and the rule holds from 40 iterations (2.6M); at 0.2 it does not hold within 400;
-# - attack_convergence_gate.json (gate; PPO, ROLAH, ROLAH-DR; α_train and 1.5 α_train): the rule holds from 380
-#   iterations at 0.4 and from 60 at 0.6, within hover's needs.
-# Where the rule does not hold (0.2, 0.4) and at every α no study measured, the budget is all 400 iterations: the
-# longest attack measured, not a converged one.
+# The evaluation budget of `python -m reforma_jax.evaluate --preset gpu`, from the committed convergence studies by
+# SPEC §8's rule on each method's own curve (`convergence.budgets_from_curves`: the largest own budget of the methods
+# studied; where several studies measured one α, the longest need; tests/test_attack_budget.py recomputes these
+# numbers from the files). 3 fresh adversaries against 2 policy seeds of each method studied (fewer than the 3 the
+# rule asks: `reproduce`'s budgets stage derives each (task, controller, α) budget from 3 seeds of its own runs),
+# parity controller, 2048 envs x 32 steps per iteration, to 26.2M env steps:
+# - attack_convergence_long.json (hover; PPO, ROLAH, REFORMA; α_train and 1.5 α_train): at 0.6 PPO's curve meets the
+#   rule from 220 iterations, ROLAH's from 260, REFORMA's from 200: 260 (17.0M env steps); at α_train = 0.4 PPO's and
+#   REFORMA's do not within the 400 iterations trained (the last quarter still lowers them by 0.007 and 0.016);
+# - attack_convergence_alphas.json (hover; 0.5 α_train and the paper's literal α): at 0.005, 0.01 and 0.015 every
+#   method's curve is flat from its first points and meets the rule from 40 iterations (2.6M); at 0.2 PPO's and
+#   REFORMA's do not within 400;
+# - attack_convergence_gate.json (gate; PPO, ROLAH, ROLAH-DR; α_train and 1.5 α_train): at 0.6 every curve meets the
+#   rule from 60 iterations; at 0.4 ROLAH's does not within 400.
+# Where a method's curve does not meet the rule (0.2, 0.4) and at every α no study measured, the budget is all 400
+# iterations: the longest attack measured, not a converged one.
 CONVERGED_BUDGET_CURVES = ("experiments/results/figures/attack_convergence_long.json",
                            "experiments/results/figures/attack_convergence_alphas.json",
                            "experiments/results/figures/attack_convergence_gate.json")
@@ -216,8 +220,9 @@ def _round_program(env: tasks.Env, budget: AttackBudget, score_episodes: int, se
 
 
 def _spread(selection: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """[S] the std across each policy's valid adversaries of their selection returns."""
-    return np.array([np.std(row[ok]) for row, ok in zip(selection, valid, strict=True)])
+    """[S] the sample std (ddof = 1, as every spread the tables report) across each policy's valid adversaries of
+    their selection returns; NaN, which asks for no further round, where fewer than two are valid."""
+    return np.array([sample_std(row[ok]) for row, ok in zip(selection, valid, strict=True)], np.float64)
 
 
 def _round_setup(env: tasks.Env, alpha: float, budget: AttackBudget, score_keys: jax.Array,
@@ -315,4 +320,4 @@ def budget_from_curve(steps: list[int], ret: np.ndarray, tolerance: float = 0.00
 
 
 CONVERGED_BUDGET = AttackBudget(iterations=400, rounds=3,
-                                per_alpha=((0.6, 220), (0.005, 40), (0.01, 40), (0.015, 40)))
+                                per_alpha=((0.6, 260), (0.005, 40), (0.01, 40), (0.015, 40)))

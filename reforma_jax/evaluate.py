@@ -41,6 +41,7 @@ import numpy as np
 from reforma_jax import checkpoint, methods, prng, rundir, tasks, xla_cache
 from reforma_jax.config import ALPHA_TRAIN, TrainConfig, resolve_preset
 from reforma_jax.policy import Policy, act_fn, fingerprint, load_policy
+from reforma_jax.protocol import PRESETS
 from reforma_jax.rl import attack, rollout
 from reforma_jax.rl.attack import AttackBudget, alpha_key
 from reforma_jax.runlog import check_writable, write_json
@@ -376,19 +377,15 @@ def plot_bars(res: dict[str, Any], path: str | Path) -> None:
 
 
 def preset_settings(name: str) -> tuple[AttackBudget, int]:
-    """(attack budget, evaluation episodes) of a preset: `reproduce.PRESETS`' (gpu: the paper's protocol,
+    """(attack budget, evaluation episodes) of a preset: `protocol.PRESETS`' (gpu: the paper's protocol,
     `attack.CONVERGED_BUDGET` and 1024 episodes; cpu: minutes for one run on 2 cores; tiny: smoke tests)."""
-    from reforma_jax import reproduce  # which imports this module
-
-    p = reproduce.PRESETS[resolve_preset(name)]
+    p = PRESETS[resolve_preset(name)]
     return p.budget, p.episodes
 
 
 def budget_text(budget: AttackBudget) -> str:
-    """The budget in words (`paper.budget_text`)."""
-    from reforma_jax import paper  # which imports this module
-
-    return paper.budget_text(budget.as_dict())
+    """The budget in words (`attack.budget_text`)."""
+    return attack.budget_text(budget.as_dict())
 
 
 def budget_note(budget: AttackBudget, preset: str, episodes: int, learned: bool = True) -> str | None:
@@ -411,30 +408,28 @@ def budget_note(budget: AttackBudget, preset: str, episodes: int, learned: bool 
 
 
 def _parser() -> argparse.ArgumentParser:
-    from reforma_jax import reproduce  # the presets (reproduce imports this module)
-
     def default(field: str) -> str:
-        return ", ".join(f"{n} {getattr(p.budget, field)}" for n, p in reproduce.PRESETS.items())
+        return ", ".join(f"{n} {getattr(p.budget, field)}" for n, p in PRESETS.items())
 
     b = DEFAULT_BUDGET
     ap = argparse.ArgumentParser(prog="python -m reforma_jax.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
                     help="run directories (train --out), e.g. one per method: a row each, on the same episodes")
-    ap.add_argument("--preset", default="auto", choices=("auto", *reproduce.PRESETS),
+    ap.add_argument("--preset", default="auto", choices=("auto", *PRESETS),
                     help="the attack budget and episodes: auto (cpu on a CPU backend, gpu otherwise, as train "
                          "picks), " + "; ".join(
                              f"{n} ({p.budget.seeds} adversaries x {p.budget.env_steps:,} env steps"
                              + (" at most" if p.budget.per_alpha else "") + f", up to {p.budget.rounds} rounds, "
                              f"{p.episodes} episodes" + (": the paper's, rl.attack.CONVERGED_BUDGET" if n == "gpu"
                                                          else "") + ")"
-                             for n, p in reproduce.PRESETS.items()))
+                             for n, p in PRESETS.items()))
     ap.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
                     help=methods.IMPORT_HELP)
     ap.add_argument("--episodes", type=int, default=None,
                     help="evaluation episodes per condition and policy seed, the same for every run (common random "
                          "numbers; default: the preset's, " + ", ".join(f"{n} {p.episodes}" for n, p in
-                                                                        reproduce.PRESETS.items()) + ")")
+                                                                        PRESETS.items()) + ")")
     ap.add_argument("--seed", type=int, default=12345, help="seed of the evaluation episodes (shared by all runs)")
     ap.add_argument("--task", default=None, help="evaluate on another task than the runs'")
     ap.add_argument("--no-learned", action="store_true", help="skip the learned-adversary conditions")

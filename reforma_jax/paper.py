@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from reforma_jax import evaluate, methods
+from reforma_jax.rl.attack import budget_text
 from reforma_jax.runlog import write_json
 from reforma_jax.stats import sample_std
 
@@ -403,19 +404,6 @@ def _command(res: dict[str, Any]) -> str:
 def _devices(res: dict[str, Any]) -> str:
     v = res.get("versions") or res.get("provenance", {}).get("versions", {})
     return ", ".join(res.get("evaluated_on") or v.get("devices", [])[:1])
-
-
-def budget_text(b: dict[str, Any]) -> str:
-    """The learned attack's budget (`AttackBudget.as_dict()`) in words, its per-α budgets and extra rounds included."""
-    steps = b["envs"] * b["unroll"]
-    text = f"the strongest of {b['seeds']} fresh adversaries"
-    if b.get("rounds", 1) > 1:
-        text += (f" (up to {b['seeds'] * b['rounds']} where their spread on the selection episodes exceeds "
-                 f"{b['spread_limit']:g})")
-    text += f", {b['env_steps_per_adversary']:,} env steps each"
-    if b.get("per_alpha"):
-        text += " (" + ", ".join(f"{it * steps:,} at α = {a:g}" for a, it in b["per_alpha"]) + ")"
-    return text
 
 
 def table4_header(res: dict[str, Any]) -> str:

@@ -24,8 +24,9 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 # The slowest files first, measured on 2 cores (pytest --durations): the workers take files in collection order, so
 # the long ones start at once and the short ones fill in behind them.
-SLOWEST_FIRST = ("test_reproduce.py", "test_train.py", "test_rma.py", "test_herd.py", "test_envs.py", "test_tasks.py",
-                 "test_multiprocess.py", "test_sim.py", "test_evaluate.py", "test_methods.py", "test_notebooks.py",
+SLOWEST_FIRST = ("test_reproduce.py", "test_train.py", "test_rma.py", "test_herd.py", "test_multiprocess.py",
+                 "test_cli.py", "test_sim.py", "test_archive.py", "test_notebooks.py", "test_envs.py", "test_tasks.py",
+                 "test_evaluate.py", "test_methods.py", "test_rigid.py", "test_vocabulary.py", "test_sim_version.py",
                  "test_packaging.py")
 
 

@@ -68,7 +68,7 @@ def test_source_checkout_not_installed_reads_the_checkouts_mjcf(monkeypatch):
 
 
 LAYERS = ("sim", "tasks", "rl")  # then everything else: train, evaluate, reproduce, the CLIs
-UTILITIES = {"prng", "treeutil", "xla_cache", "fields", "runlog"}  # helpers any layer may use
+UTILITIES = {"prng", "treeutil", "xla_cache", "fields", "runlog", "stats"}  # helpers any layer may use
 
 
 def _package_imports(source: str, package: tuple[str, ...]) -> set[str]:

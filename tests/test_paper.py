@@ -226,3 +226,12 @@ def test_table_statistics_restates_a_committed_table_with_the_corrected_tests(tm
     assert "Not in this table" not in text and "*Does the latent help" in text
     (tmp_path / "x.json").write_text("[1, 2]")
     assert table_statistics.main([str(tmp_path / "x.json")]) == 2
+
+
+def test_the_presets_table4_grid_is_the_papers():
+    """reforma_jax.protocol writes the paper's Table IV grid out (the presets import nothing of the tables): the same
+    rows, in the same order, as the paper's values."""
+    from reforma_jax import protocol
+
+    assert protocol.TABLE4_GRID == tuple(paper.TABLE4_PAPER)
+    assert protocol.PRESETS["gpu"].table4_grid == protocol.TABLE4_GRID

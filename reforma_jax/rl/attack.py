@@ -321,3 +321,16 @@ def budget_from_curve(steps: list[int], ret: np.ndarray, tolerance: float = 0.00
 
 CONVERGED_BUDGET = AttackBudget(iterations=400, rounds=3,
                                 per_alpha=((0.6, 260), (0.005, 40), (0.01, 40), (0.015, 40)))
+
+
+def budget_text(b: dict[str, Any]) -> str:
+    """The learned attack's budget (`AttackBudget.as_dict()`) in words, its per-α budgets and extra rounds included."""
+    steps = b["envs"] * b["unroll"]
+    text = f"the strongest of {b['seeds']} fresh adversaries"
+    if b.get("rounds", 1) > 1:
+        text += (f" (up to {b['seeds'] * b['rounds']} where their spread on the selection episodes exceeds "
+                 f"{b['spread_limit']:g})")
+    text += f", {b['env_steps_per_adversary']:,} env steps each"
+    if b.get("per_alpha"):
+        text += " (" + ", ".join(f"{it * steps:,} at α = {a:g}" for a, it in b["per_alpha"]) + ")"
+    return text

@@ -1,0 +1,151 @@
+"""`--dry-run`'s model of device time: measured rates per device and what each unit is expected to take."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from reforma_jax.config import ALPHA_TRAIN, TrainConfig
+from reforma_jax.reproduction.context import (
+    Context,
+    Unit,
+)
+from reforma_jax.rl.attack import AttackBudget, alpha_key
+
+# Rates for --dry-run's estimates before anything has run in DIR (then DIR/timings.json replaces them), per device
+# (`--estimate-for`; by default this machine's): env steps/s of all seeds together per kind of training run
+# ("herd_adapt": REFORMA's and REFORMA-n's phase 1), of the learned attack ("attack_adapt": against a policy with ρ)
+# and of a clean evaluation; seconds to compile a training phase ("compile", "compile_phase2") and one evaluation
+# program ("eval_compile": a policy shape's learned attack of one budget length, the first with its clean
+# evaluation); seconds per training phase outside compiling and training ("phase_overhead": the periodic and final
+# evaluations, checkpoints, export). BENCHMARKS.md, "Reproducing the paper", has the runs they come from:
+# - h200: one NVIDIA H200, the train stage of parity hover at 10 vmapped seeds; the attack rates from
+#   experiments/profile_attack.py at the evaluation's shape (10 policies × 3 adversaries × 2048 envs; PPO's policies,
+#   and REFORMA-shaped ones with ρ carried), the clean evaluation's from "Evaluation cost";
+# - h100: one NVIDIA H100, the train stage of parity hover at 10 seeds and the evaluate stage's first units on parity
+#   gate (the attack rate from its conditions that ran one round). Not measured there, so the H200's: "eval" and
+#   "eval_compile"; "attack_adapt" is the H200's scaled by the two GPUs' "attack" ratio;
+# - cpu: 2 cores, the tiny plan, where compiling is nearly all of it (its overhead is counted in "compile").
+# --estimate-for gpu is the H100, the GPU the reproduction's time targets are set on.
+RATES = {"h200": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
+                  "attack": 1.44e7, "attack_adapt": 9.4e6, "eval": 1.0e7,
+                  "compile": 45.0, "compile_phase2": 20.0, "eval_compile": 30.0, "phase_overhead": 25.0},
+         "h100": {"ppo": 9.6e6, "rarl": 6.4e6, "herd": 5.6e6, "herd_adapt": 4.65e6, "phase2": 1.08e6,
+                  "attack": 1.25e7, "attack_adapt": 8.2e6, "eval": 1.0e7,
+                  "compile": 50.0, "compile_phase2": 25.0, "eval_compile": 30.0, "phase_overhead": 15.0},
+         "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "herd_adapt": 2.5e4, "phase2": 1.0e4,
+                 "attack": 5.0e4, "attack_adapt": 5.0e4, "eval": 5.0e4,
+                 "compile": 45.0, "compile_phase2": 45.0, "eval_compile": 45.0, "phase_overhead": 0.0}}
+
+
+DEVICE_NAMES = {"h100": "one NVIDIA H100", "h200": "one NVIDIA H200", "cpu": "a 2-core CPU"}  # --estimate-for
+
+
+# The further rounds of fresh adversaries (AttackBudget.rounds: more where their spread exceeds the limit) and the
+# programs they compile (a round over another number of policies is another program), as a fraction of a learned
+# condition's one-round attack time: what they added on the first 13 learned conditions of the parity-gate
+# evaluations on the H100 (BENCHMARKS.md, "Reproducing the paper"). How many rounds a condition needs is known only
+# once it has run.
+FURTHER_ROUNDS = 0.64
+
+
+def _rates(ctx: Context) -> dict[str, float]:
+    return RATES[ctx.backend]
+
+
+def _train_estimate(ctx: Context, cfg: TrainConfig, shared: bool = False) -> tuple[float, float]:
+    """(seconds, of which compiling) of a training run; `shared`: phase 1 is its twin's."""
+    r = _rates(ctx)
+    rate = (r["ppo"] if not cfg.has_herd else r["rarl"] if cfg.herd_size == 1
+            else r["herd_adapt"] if cfg.has_adaptation else r["herd"])
+    steps = cfg.num_chunks * cfg.iters_per_chunk * cfg.steps_per_iter * cfg.seeds
+    t, c = (0.0, 0.0) if shared else (steps / rate + r["phase_overhead"], r["compile"])
+    if cfg.has_adaptation:
+        t += cfg.adapt_iters * cfg.steps_per_iter * cfg.seeds / r["phase2"] + r["phase_overhead"]
+        c += r["compile_phase2"]
+    return t + c, c
+
+
+def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, float]], fixed: tuple[str, ...],
+                   d: Path | None, budget: AttackBudget) -> tuple[float, float]:
+    """(seconds, of which compiling): the conditions' run time, plus compiling their programs the first time the plan
+    meets them: one learned attack per policy shape and budget length (`AttackBudget.at`: 40, 260 and 400
+    iterations are three programs), the clean evaluation with the first; later runs of that shape reuse them
+    (evaluate.evaluation_env).
+    A learned condition counts one round of adversaries at its α's budget (`AttackBudget.at`) and, where the budget
+    allows further rounds, FURTHER_ROUNDS of that on average. A condition that an earlier unit of the plan evaluates
+    on the same run `d` (Fig. 3's α that are Table II's) is one unit of the store: counted once."""
+    r, b = _rates(ctx), budget
+    shape = (cfg.task, cfg.controller, cfg.physics, cfg.spec.adaptation, cfg.seeds)
+    programs = {(shape, b.at(a).iterations) for _, a in learned}
+    new_programs = len(programs - ctx.counted)
+    ctx.counted.update(programs)
+    new_fixed = [n for n in fixed if d is None or (d, n) not in ctx.counted]
+    new_learned = [a for _, a in learned if d is None or (d, alpha_key(a)) not in ctx.counted]
+    if d is not None:
+        ctx.counted.update([(d, n) for n in fixed] + [(d, alpha_key(a)) for _, a in learned])
+    clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
+    c = r["eval_compile"] * new_programs
+    return len(new_fixed) * clean + sum(_attack_estimate(ctx, cfg, a, b) for a in new_learned) + c, c
+
+
+def _attack_estimate(ctx: Context, cfg: TrainConfig, alpha: float, budget: AttackBudget) -> float:
+    """Seconds of one learned condition at α for every seed of `cfg`, compile excluded: one round at α's budget and,
+    where the budget allows further rounds, FURTHER_ROUNDS of that."""
+    r, b = _rates(ctx), budget
+    rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
+    further = 1.0 + (FURTHER_ROUNDS if b.rounds > 1 else 0.0)
+    return b.at(alpha).env_steps * b.seeds * cfg.seeds / rate * further
+
+
+def _fig4_estimate(ctx: Context, cfg: TrainConfig) -> float:
+    """Fig. 4 is one policy seed: its fresh adversaries at α_train (one round), the staircase and calibration
+    episodes, and compiling their own programs (a longer episode, one policy)."""
+    r, p = _rates(ctx), ctx.preset
+    attack_s = p.budget.at(ALPHA_TRAIN).env_steps * p.budget.seeds / r["attack_adapt"]
+    staircase_steps = p.fig4_episodes[0] * len(p.fig4_levels) * p.fig4_every
+    calibration_steps = p.fig4_episodes[1] * cfg.task_config().max_steps
+    return r["eval_compile"] + attack_s + (staircase_steps + calibration_steps) / r["eval"]
+
+
+def _curve_estimate(ctx: Context, cfg: TrainConfig, alpha: float) -> tuple[float, float]:
+    """(seconds, of which compiling) of a curve at α: its adversaries trained to `confirm` × the preset's budget at α
+    (a prior: where the rule is met is known once the curve has run), within the cap; one evaluation per point; one
+    program per policy shape (every α shares it)."""
+    r, b, st = _rates(ctx), ctx.preset.budget, ctx.preset.study
+    points = min(st.points(b), max(2, math.ceil(st.confirm * b.at(alpha).iterations / st.every)))
+    n = min(st.policy_seeds, cfg.seeds)
+    rate = r["attack_adapt"] if cfg.has_adaptation else r["attack"]
+    train = points * st.every * b.envs * b.unroll * b.seeds * n / rate
+    score = points * st.episodes * cfg.task_config().max_steps * b.seeds * n / r["eval"]
+    shape = ("curve", cfg.task, cfg.controller, cfg.physics, cfg.spec.adaptation, n)
+    c = 0.0 if shape in ctx.counted else r["eval_compile"]
+    ctx.counted.add(shape)
+    return train + score + c, c
+
+
+def _timings_path(ctx: Context) -> Path:
+    return ctx.out / "timings.json"
+
+
+def _left(times: dict[str, float], stage: str, u: Unit) -> float:
+    """A pending unit's expected seconds: its measured time where DIR/timings.json has one, else its estimate less
+    what a stopped part-way run of it already spent (`<key>:partial`)."""
+    key = f"{stage}/{u.name}"
+    return times[key] if key in times else max(u.estimate - times.get(key + ":partial", 0.0), 0.0)
+
+
+def expected(ctx: Context, times: dict[str, float], stage: str, pending: list[Unit]) -> dict[str, float]:
+    """Each pending unit's expected seconds (`_left`), in the order they run: with `ctx.ahead`, a unit compiled while
+    the one before it runs (`execute`) counts only the part of its compile that outlasts that unit's run."""
+    out: dict[str, float] = {}
+    before = 0.0  # the run time (compile excluded) of the unit before, which hides the next one's compile
+    for u in pending:
+        t, compile_s = _left(times, stage, u), 0.0 if f"{stage}/{u.name}" in times else u.compile
+        if ctx.ahead and u.prepare is not None:
+            hidden = min(compile_s, before)
+            t, compile_s = t - hidden, compile_s - hidden
+        out[u.name] = t
+        if not u.derived:
+            before = max(t - compile_s, 0.0)
+    return out

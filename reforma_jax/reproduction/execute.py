@@ -1,0 +1,135 @@
+"""Running a plan: each unit in order, the next one's programs compiled while one runs, the time each took kept in
+DIR/timings.json; and the plan printed with its estimates (`--dry-run`)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from typing import Any
+
+from reforma_jax import runlog
+from reforma_jax.reproduction.context import (
+    Context,
+    Stopped,
+    Unit,
+)
+from reforma_jax.reproduction.estimates import (
+    DEVICE_NAMES,
+    _timings_path,
+    expected,
+)
+
+
+class _Ahead:
+    """The next unit's programs, compiled in a thread while the current unit runs (`Unit.prepare`): the device
+    trains one run while the host compiles the next. A unit waits for its own before it starts, so nothing is
+    compiled twice; a prepare that fails is reported, and the unit then compiles when it runs (where the same
+    error, if it is one, stops it). Its `speculate` compiles until the unit is due (it waits for one compile at
+    most)."""
+
+    def __init__(self) -> None:
+        self.unit: Unit | None = None
+        self.thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        self.due = threading.Event()
+
+    def start(self, u: Unit) -> None:
+        def work() -> None:
+            try:
+                u.prepare()
+                if u.speculate is not None:
+                    u.speculate(lambda: not self.due.is_set())
+            except Exception as e:  # noqa: BLE001 (reported when the unit starts)
+                self.error = e
+
+        self.unit, self.error = u, None
+        self.due.clear()
+        self.thread = threading.Thread(target=work, name=f"compile {u.name}", daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        """Wait for a compile still running: the process must not exit while XLA compiles in a thread."""
+        self.due.set()  # no more speculative compiles
+        if self.thread is not None and self.thread.is_alive():
+            print(f"finishing the compile of {self.unit.stage}/{self.unit.name} started ahead (up to a compile's "
+                  "time) before stopping", file=sys.stderr, flush=True)
+            self.thread.join()
+
+    def wait(self, u: Unit) -> None:
+        if self.unit is not u:
+            return
+        self.due.set()
+        self.thread.join()
+        if self.error is not None:
+            print(f"compiling {u.stage}/{u.name} ahead failed ({self.error!r}); it compiles when it starts",
+                  file=sys.stderr, flush=True)
+        self.unit = None
+
+
+def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str, Any]:
+    """Run every unit that is not done, stage by stage, with a progress bar per stage (its total is the stage's
+    estimated seconds, so its rate and ETA read in estimated device seconds). With `ctx.ahead`, the next unit of
+    the stage that can be prepared compiles in a thread while one runs."""
+    from tqdm import tqdm
+
+    times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
+    computed: list[str] = []
+    for stage in dict.fromkeys(u.stage for u in units):
+        todo = [u for u in units if u.stage == stage]
+        pending = [u for u in todo if not u.done()]
+        est = expected(ctx, times, stage, pending)
+        bar = tqdm(total=max(sum(est.values()), 1e-9), disable=not progress, desc=f"{stage} ({len(pending)}/"
+                   f"{len(todo)} to do)", unit="s", bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} est. s "
+                   "[{elapsed}<{remaining}]")
+        ahead = _Ahead()
+        try:
+            for i, u in enumerate(pending):
+                ctx.check_time()
+                base = bar.n
+                t0 = time.perf_counter()  # a unit's time includes waiting for what was compiled ahead for it
+                key = f"{stage}/{u.name}"
+                ahead.wait(u)
+                nxt = next((v for v in pending[i + 1:] if v.prepare is not None), None)
+                # one at a time, and not for a unit that the time limit will not let start (this one is expected to
+                # end past it)
+                if (ctx.ahead and nxt is not None and ahead.unit is None
+                        and (ctx.deadline is None or t0 + est[u.name] < ctx.deadline)):
+                    ahead.start(nxt)
+                try:
+                    u.run(lambda f, base=base, e=est[u.name], bar=bar: bar.update(base + f * e - bar.n))
+                except (Stopped, KeyboardInterrupt):
+                    if not u.derived:  # the time a unit stopped part-way took counts when it finishes
+                        times[key + ":partial"] = times.get(key + ":partial", 0.0) + time.perf_counter() - t0
+                        runlog.write_json(_timings_path(ctx), times)
+                    raise
+                if not u.derived:
+                    times[key] = times.pop(key + ":partial", 0.0) + time.perf_counter() - t0
+                    runlog.write_json(_timings_path(ctx), times)
+                    computed.append(key)
+                    ctx.finished_units += 1
+                bar.update(base + est[u.name] - bar.n)
+        finally:  # a stop or an error: the compile running ahead finishes before the process may exit
+            ahead.close()
+        bar.close()
+    return {"computed": computed, "store_puts": ctx.store.puts, "store_hits": ctx.store.hits}
+
+
+def dry_run(ctx: Context, units: list[Unit]) -> str:
+    times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
+    lines = [f"plan: preset {ctx.preset.name}, controllers {', '.join(ctx.controllers)}, physics {ctx.physics}, tasks "
+             f"{', '.join(ctx.tasks)}, out {ctx.out} (estimated device seconds on {DEVICE_NAMES[ctx.backend]}"
+             f"{', each unit compiled while the one before runs' if ctx.ahead else ''}; 'measured' where "
+             "DIR/timings.json has the unit)", "", "| stage | units | to do | estimated s | of which measured |",
+             "|---|---|---|---|---|"]
+    total = 0.0
+    for stage in dict.fromkeys(u.stage for u in units):
+        todo = [u for u in units if u.stage == stage]
+        pending = [u for u in todo if not u.done()]
+        measured = [u for u in pending if f"{stage}/{u.name}" in times]
+        est = sum(expected(ctx, times, stage, pending).values())
+        total += est
+        lines.append(f"| {stage} | {len(todo)} | {len(pending)} | {est:.0f} | {len(measured)} |")
+    lines.append(f"| all | {len(units)} | | {total:.0f} ({total / 60:.1f} min) | |")
+    return "\n".join(lines)

@@ -27,7 +27,7 @@ from typing import Any
 import jax
 
 from reforma_jax import methods
-from reforma_jax.config import build_config, parse_value
+from reforma_jax.config import build_config, parse_sets
 from reforma_jax.runlog import versions, write_json
 from reforma_jax.train import run
 
@@ -64,13 +64,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--out", default=os.environ.get("OUT", "profile_out"),
                     help="folder of the run directories and profile_train.json (default: $OUT or profile_out)")
     args = ap.parse_args(argv)
-    bad = [kv for kv in args.set if "=" not in kv]
-    if bad:
-        ap.error(f"--set takes KEY=VALUE, got {bad[0]!r}")
-    extra = {k: parse_value(v) for k, v in (kv.split("=", 1) for kv in args.set)}
-    names = [m.strip() for m in args.methods.split(",") if m.strip()]
-    for m in names:
-        methods.get(m)  # an unknown method is a clear error before anything runs
+    try:  # bad overrides or an unknown method: a clear error before anything runs
+        extra, names = parse_sets(args.set), methods.parse_list(args.methods)
+    except ValueError as e:
+        ap.error(str(e))
     out = Path(args.out)
     res: dict[str, Any] = {"artifact": "profile_train", "versions": versions(), "settings": vars(args), "runs": {}}
     rows = {}

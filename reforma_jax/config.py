@@ -235,6 +235,14 @@ def parse_value(text: str) -> Any:
     return text
 
 
+def parse_sets(items: list[str]) -> dict[str, Any]:
+    """`--set KEY=VALUE` items → {KEY: parse_value(VALUE)}; an item without "=" is a ValueError that names it."""
+    bad = [kv for kv in items if "=" not in kv]
+    if bad:
+        raise ValueError(f"--set takes KEY=VALUE, got {bad[0]!r}")
+    return {k.strip(): parse_value(v.strip()) for k, v in (kv.split("=", 1) for kv in items)}
+
+
 # SimConfig fields that a TrainConfig holds itself: `task.physics` / `task.controller` set those, not an override
 _RUN_SIM_FIELDS = ("physics", "controller")
 

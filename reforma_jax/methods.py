@@ -99,6 +99,14 @@ def get(name: str) -> Method:
     return METHODS[name]
 
 
+def parse_list(text: str) -> list[str]:
+    """Comma-separated method names (a script's --methods) → the names, each registered (`get`'s error if not)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    for n in names:
+        get(n)
+    return names
+
+
 def require_registered(name: Any, where: str) -> None:
     """ValueError "WHERE: unknown method X: pass --import MODULE that registers it" unless `name` is registered: what
     a run directory naming a method of a module not imported says."""

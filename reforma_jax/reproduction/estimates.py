@@ -22,17 +22,21 @@ from reforma_jax.rl.attack import AttackBudget, alpha_key
 # - h200: one NVIDIA H200, the train stage of parity hover at 10 vmapped seeds; the attack rates from
 #   experiments/profile_attack.py at the evaluation's shape (10 policies × 3 adversaries × 2048 envs; PPO's policies,
 #   and REFORMA-shaped ones with ρ carried), the clean evaluation's from "Evaluation cost";
-# - h100: one NVIDIA H100, the train stage of parity hover at 10 seeds and the evaluate stage's first units on parity
-#   gate (the attack rate from its conditions that ran one round). Not measured there, so the H200's: "eval" and
-#   "eval_compile"; "attack_adapt" is the H200's scaled by the two GPUs' "attack" ratio;
+# - h100: one NVIDIA H100 with the closed-form physics (`physics="rigid"`, SIM_VERSION 2): "ppo", "herd" (ROLAH) and
+#   "herd_adapt" (REFORMA's phase 1) are experiments/profile_train.py's training rates at 10 seeds, "compile" its
+#   longest phase-1 compile (REFORMA's), "attack" experiments/profile_attack.py's at the evaluation's shape
+#   (results/bench/profile_*_h100_rigid.json). Not measured with it: "rarl" is ROLAH's (a herd of one does no more
+#   work per step), "attack_adapt" the mjx.step measurement scaled by the two physics' "attack" ratio (2.78), and
+#   "phase2", "eval", "eval_compile" and "phase_overhead" are the mjx.step ones (slower than the closed form's:
+#   the estimate errs long there);
 # - cpu: 2 cores, the tiny plan, where compiling is nearly all of it (its overhead is counted in "compile").
 # --estimate-for gpu is the H100, the GPU the reproduction's time targets are set on.
 RATES = {"h200": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
                   "attack": 1.44e7, "attack_adapt": 9.4e6, "eval": 1.0e7,
                   "compile": 45.0, "compile_phase2": 20.0, "eval_compile": 30.0, "phase_overhead": 25.0},
-         "h100": {"ppo": 9.6e6, "rarl": 6.4e6, "herd": 5.6e6, "herd_adapt": 4.65e6, "phase2": 1.08e6,
-                  "attack": 1.25e7, "attack_adapt": 8.2e6, "eval": 1.0e7,
-                  "compile": 50.0, "compile_phase2": 25.0, "eval_compile": 30.0, "phase_overhead": 15.0},
+         "h100": {"ppo": 2.9e7, "rarl": 1.18e7, "herd": 1.18e7, "herd_adapt": 8.2e6, "phase2": 1.08e6,
+                  "attack": 3.48e7, "attack_adapt": 2.28e7, "eval": 1.0e7,
+                  "compile": 40.0, "compile_phase2": 25.0, "eval_compile": 30.0, "phase_overhead": 15.0},
          "cpu": {"ppo": 7.0e4, "rarl": 4.0e4, "herd": 2.5e4, "herd_adapt": 2.5e4, "phase2": 1.0e4,
                  "attack": 5.0e4, "attack_adapt": 5.0e4, "eval": 5.0e4,
                  "compile": 45.0, "compile_phase2": 45.0, "eval_compile": 45.0, "phase_overhead": 0.0}}

@@ -19,9 +19,11 @@ from reforma_jax.rl.attack import AttackBudget, alpha_key
 # program ("eval_compile": a policy shape's learned attack of one budget length, the first with its clean
 # evaluation); seconds per training phase outside compiling and training ("phase_overhead": the periodic and final
 # evaluations, checkpoints, export). BENCHMARKS.md, "Reproducing the paper", has the runs they come from:
-# - h200: one NVIDIA H200, the train stage of parity hover at 10 vmapped seeds; the attack rates from
-#   experiments/profile_attack.py at the evaluation's shape (10 policies × 3 adversaries × 2048 envs; PPO's policies,
-#   and REFORMA-shaped ones with ρ carried), the clean evaluation's from "Evaluation cost";
+# - h200: one NVIDIA H200. Measured there with `mjx.step` only (the train stage of parity hover at 10 vmapped seeds;
+#   experiments/profile_attack.py at the evaluation's shape; the clean evaluation's "Evaluation cost"), so the rates
+#   of the closed form are the H100's below times the H200 / H100 ratio of those `mjx.step` measurements (1.08 for
+#   PPO, 1.11 for the herd, 1.12 for REFORMA's phase 1, 1.15 for the attack; 1.26 for phase 2); compile times and
+#   overhead stay the H200's own;
 # - h100: one NVIDIA H100 with the closed-form physics (`physics="rigid"`, SIM_VERSION 2): "ppo", "herd" (ROLAH) and
 #   "herd_adapt" (REFORMA's phase 1) are experiments/profile_train.py's training rates at 10 seeds, "compile" its
 #   longest phase-1 compile (REFORMA's), "attack" experiments/profile_attack.py's at the evaluation's shape
@@ -31,8 +33,8 @@ from reforma_jax.rl.attack import AttackBudget, alpha_key
 #   the estimate errs long there);
 # - cpu: 2 cores, the tiny plan, where compiling is nearly all of it (its overhead is counted in "compile").
 # --estimate-for gpu is the H100, the GPU the reproduction's time targets are set on.
-RATES = {"h200": {"ppo": 1.04e7, "rarl": 7.1e6, "herd": 6.2e6, "herd_adapt": 5.2e6, "phase2": 1.36e6,
-                  "attack": 1.44e7, "attack_adapt": 9.4e6, "eval": 1.0e7,
+RATES = {"h200": {"ppo": 3.14e7, "rarl": 1.31e7, "herd": 1.31e7, "herd_adapt": 9.2e6, "phase2": 1.36e6,
+                  "attack": 4.0e7, "attack_adapt": 2.62e7, "eval": 1.0e7,
                   "compile": 45.0, "compile_phase2": 20.0, "eval_compile": 30.0, "phase_overhead": 25.0},
          "h100": {"ppo": 2.9e7, "rarl": 1.18e7, "herd": 1.18e7, "herd_adapt": 8.2e6, "phase2": 1.08e6,
                   "attack": 3.48e7, "attack_adapt": 2.28e7, "eval": 1.0e7,

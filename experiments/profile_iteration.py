@@ -28,9 +28,10 @@ import jax
 
 from reforma_jax import methods
 from reforma_jax.config import build_config, parse_sets
-from reforma_jax.rl import herd, networks, ppo, rollout
+from reforma_jax.rl import herd, ppo, rollout
 from reforma_jax.runlog import versions, write_json
 from reforma_jax.train import make_train, seed_keys_for
+from reforma_jax.training import phase1
 
 
 def timed(fn: Any, *args: Any, repeats: int) -> dict[str, float]:
@@ -78,11 +79,7 @@ def parts(cfg: Any, repeats: int) -> dict[str, dict[str, float]]:
                                    ppo.UpdateJob(herd.gather(c.herd, c.worst), ta, jax.random.split(c.key, k),
                                                  cfg.ppo, herd=True)])
 
-    def score(c: Any) -> Any:
-        keys = jax.random.split(c.key, cfg.score_episodes)
-        act = rollout.training_act(c.learner.params)
-        return jax.vmap(lambda p: rollout.episode_returns(
-            env, act, keys, adversary=functools.partial(networks.deterministic_action, p)))(c.herd.params)
+    score = functools.partial(phase1.score_herd, cfg, env, trainer.mesh)  # what training runs
 
     out["update herd"] = timed(jax.vmap(herd_alone), carry, tr_adv, repeats=repeats)
     out["updates in turn"] = timed(jax.vmap(in_turn), carry, tr, tr_adv, repeats=repeats)

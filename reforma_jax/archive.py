@@ -41,7 +41,7 @@ from typing import Any
 from reforma_jax.config import sim_version_of
 from reforma_jax.rundir import CONFIG, SUMMARY, RunDir
 from reforma_jax.sim.quadrotor import SIM_VERSION
-from reforma_jax.store import VERSION, Store, digest
+from reforma_jax.store import VERSION, Store, canonical, digest
 
 FORMAT = "reforma_jax.units/1"  # a units file's header names it
 POLICIES, UNITS, OTHER = "policies", "units", "other"
@@ -50,10 +50,6 @@ TIMINGS, COMMANDS = "timings.json", "commands.jsonl"  # reproduce's record of it
 
 class ArchiveError(Exception):
     """A folder or file is not what it should be; the message names it."""
-
-
-def _canonical(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"))
 
 
 # --- runs ----------------------------------------------------------------------------------------------------------
@@ -177,11 +173,11 @@ def units_text(units: dict[str, dict[str, Any]]) -> str:
     keys = sorted(units)
     dets = [units[k]["key"] for k in keys]
     common = {name: v for name, v in dets[0].items()
-              if all(name in d and _canonical(d[name]) == _canonical(v) for d in dets[1:])} if dets else {}
-    lines = [_canonical({"format": FORMAT, "store_version": VERSION, "units": len(keys), "common": common})]
+              if all(name in d and canonical(d[name]) == canonical(v) for d in dets[1:])} if dets else {}
+    lines = [canonical({"format": FORMAT, "store_version": VERSION, "units": len(keys), "common": common})]
     for k in keys:
         u = units[k]
-        lines.append(_canonical({"key": {n: v for n, v in u["key"].items() if n not in common}, "value": u["value"],
+        lines.append(canonical({"key": {n: v for n, v in u["key"].items() if n not in common}, "value": u["value"],
                                  "made": u.get("made", {})}))
     return "\n".join(lines) + "\n"
 

@@ -37,13 +37,14 @@ def default_root() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "reforma_jax" / "store"
 
 
-def _canonical(obj: Any) -> str:
+def canonical(obj: Any) -> str:
+    """The one JSON form of a value: sorted keys, no spaces (what a key's digest hashes, what kept files hold)."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
 def digest(determinants: dict[str, Any]) -> str:
     """The key of a unit: SHA-256 of the canonical JSON of its determinants (and the store version)."""
-    return hashlib.sha256(_canonical({"store_version": VERSION, **determinants}).encode()).hexdigest()
+    return hashlib.sha256(canonical({"store_version": VERSION, **determinants}).encode()).hexdigest()
 
 
 class Store:

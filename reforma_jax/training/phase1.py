@@ -83,7 +83,7 @@ def _make_train(cfg: TrainConfig, mesh: Any) -> Trainer:
     init = functools.partial(_init, cfg, encoder, reset_batch)
     iteration = functools.partial(_iteration, cfg, env, mesh)
     return Trainer(cfg=cfg, mesh=mesh, env=env, init=init, init_seeds=lambda keys: stack([init(k) for k in keys]),
-                   chunk=functools.partial(_chunk, cfg, iteration, functools.partial(_score, cfg, env, mesh)),
+                   chunk=functools.partial(_chunk, cfg, iteration, functools.partial(score_herd, cfg, env, mesh)),
                    evaluate=functools.partial(_evaluate, env, mesh))
 
 
@@ -127,7 +127,7 @@ def _iteration(cfg: TrainConfig, env: tasks.Env, mesh: Any, carry: TrainCarry, _
     return carry, m
 
 
-def _score(cfg: TrainConfig, env: tasks.Env, mesh: Any, carry: TrainCarry) -> TrainCarry:
+def score_herd(cfg: TrainConfig, env: tasks.Env, mesh: Any, carry: TrainCarry) -> TrainCarry:
     """Re-score all m adversaries on the same deterministic episodes; re-select the worst k."""
     key, k_eps = jax.random.split(carry.key)
     keys = shd.constrain(mesh, jax.random.split(k_eps, cfg.score_episodes))  # common random numbers

@@ -8,6 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import attack_convergence  # noqa: E402
+import bench_targets  # noqa: E402
 import profile_train  # noqa: E402
 
 sys.path.pop(0)
@@ -56,3 +57,24 @@ def test_physics_check_pairs_seeds_and_reports_the_seed_noise():
                                            "conditions": {"none": c}}]})
     assert "| hover/ppo/parity | none | 0.8000 | 0.8100 | +0.0100 ± 0.0100 |" in md
     assert physics_check.main(["/nonexistent/run"]) == 2
+
+
+def test_bench_targets_reads_each_target_from_its_measurements_and_judges_it():
+    """Each target's value from the measurements it needs (the herd's a ratio of two runs, the cache's cost a
+    difference of two compiles); a missing or failed measurement leaves its targets unmeasured, never met."""
+    m = {"hover_off": {"result": {"env_steps_per_s": 2.5e7, "compile_s": 9.0, "to_0.88_s": 12.0}},
+         "hover_cold": {"result": {"compile_s": 11.0, "to_0.88_s": 14.0}},
+         "hover_warm": {"result": None},  # its command failed
+         "ppo_10": {"result": {"train_s": 10.0}}, "rolah_10": {"result": {"train_s": 14.0}},
+         "attack": {"result": {"env_steps_per_s": 7e7}}}
+    v = bench_targets.values(m)
+    assert v["ppo_1seed"] == 2.5e7 and v["hover_cold"] == 14.0 and v["hover_warm"] is None
+    assert v["cache_cost"] == pytest.approx(2.0) and v["herd_ratio"] == pytest.approx(1.4)
+    assert v["attack_rho"] is None and v["phase2"] is None
+    goals = {name: (goal, sense) for name, _, goal, sense, _ in bench_targets.TARGETS}
+    judged = {name: bench_targets.met(v[name], *goals[name]) for name in goals}
+    assert judged == {"ppo_1seed": "yes", "hover_cold": "no", "hover_warm": "–", "cache_cost": "no",
+                      "herd_ratio": "yes", "attack": "no", "attack_rho": "–", "phase2": "–"}
+    rows = bench_targets.table([{"measurements": m}, {"measurements": {}}], ["after", "before"]).splitlines()
+    assert len(rows) == 2 + len(bench_targets.TARGETS)
+    assert rows[2].split(" | ")[1:] == ["≥ 2e7", "2.5e7", "–", "yes", "– |"]

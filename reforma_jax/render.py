@@ -468,7 +468,7 @@ def render_run(run_dir: str | Path, out: str | Path, *, task: str | None = None,
     return {**summary, "frames_array": frames}
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m reforma_jax.render", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run_dir", metavar="RUN_DIR",
@@ -498,28 +498,39 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--adv-envs", type=int, default=VIDEO_BUDGET.envs, help="learned: envs per iteration")
     ap.add_argument("--adv-unroll", type=int, default=VIDEO_BUDGET.unroll, help="learned: steps per iteration")
     ap.add_argument("--adv-seed", type=int, default=0, help="learned: the adversary's seed")
+    return ap
+
+
+def _settings(args: argparse.Namespace) -> tuple[AttackBudget, CameraSpec]:
+    """The learned adversary's budget and the camera from `args`, every option checked: ValueError names the bad one."""
+    if args.disturbance not in DISTURBANCES:
+        raise ValueError(f"unknown disturbance {args.disturbance!r}; valid: {', '.join(DISTURBANCES)}")
+    if args.task is not None:
+        tasks.task_config(args.task)
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    if not 0.0 <= args.alpha <= 1.0:
+        raise ValueError(f"--alpha must be in [0, 1], got {args.alpha}")
+    if args.fps is not None and not args.fps > 0:
+        raise ValueError(f"--fps must be > 0, got {args.fps}")
+    if Path(args.out).suffix.lower() not in ("", ".mp4", ".gif"):
+        raise ValueError(f"--out {args.out!r}: use .mp4, .gif or a folder (no suffix)")
+    minibatches = VIDEO_BUDGET.minibatches if (args.adv_envs * args.adv_unroll) % VIDEO_BUDGET.minibatches == 0 \
+        else 1
+    budget = AttackBudget(seeds=1, iterations=args.adv_iters, envs=args.adv_envs, unroll=args.adv_unroll,
+                          minibatches=minibatches)
+    camera = CameraSpec(args.camera, args.distance, args.azimuth, args.elevation)
+    if args.width < 16 or args.height < 16:
+        raise ValueError(f"--width and --height must be >= 16, got {args.width} x {args.height}")
+    return budget, camera
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = _parser()
     args = ap.parse_args(argv)
     try:
         methods.import_modules(args.imports)  # before the run's config is read: the method it names
-        if args.disturbance not in DISTURBANCES:
-            raise ValueError(f"unknown disturbance {args.disturbance!r}; valid: {', '.join(DISTURBANCES)}")
-        if args.task is not None:
-            tasks.task_config(args.task)
-        if args.steps is not None and args.steps < 1:
-            raise ValueError(f"--steps must be >= 1, got {args.steps}")
-        if not 0.0 <= args.alpha <= 1.0:
-            raise ValueError(f"--alpha must be in [0, 1], got {args.alpha}")
-        if args.fps is not None and not args.fps > 0:
-            raise ValueError(f"--fps must be > 0, got {args.fps}")
-        if Path(args.out).suffix.lower() not in ("", ".mp4", ".gif"):
-            raise ValueError(f"--out {args.out!r}: use .mp4, .gif or a folder (no suffix)")
-        minibatches = VIDEO_BUDGET.minibatches if (args.adv_envs * args.adv_unroll) % VIDEO_BUDGET.minibatches == 0 \
-            else 1
-        budget = AttackBudget(seeds=1, iterations=args.adv_iters, envs=args.adv_envs, unroll=args.adv_unroll,
-                              minibatches=minibatches)
-        camera = CameraSpec(args.camera, args.distance, args.azimuth, args.elevation)
-        if args.width < 16 or args.height < 16:
-            raise ValueError(f"--width and --height must be >= 16, got {args.width} x {args.height}")
+        budget, camera = _settings(args)
     except ValueError as e:
         ap.error(str(e))
     try:

@@ -134,6 +134,50 @@ def _out_tree(recipe: list[Any], arg_trees: list[Any]) -> Any:
     return one(recipe[0])
 
 
+def _kept_path(folder: Path, name: str, key: Any, args: tuple[Any, ...],
+               avals: list[jax.ShapeDtypeStruct]) -> tuple[Path, str]:
+    """The kept program's file and identity: everything that traced it (see above)."""
+    tree = re.sub(r" at 0x[0-9a-f]+", "", str(jax.tree.structure(args)))  # static fields' functions: in the digest
+    ident = json.dumps([name, key, SIM_VERSION, _code_digest(), runlog.versions(), jax.default_backend(), tree,
+                        [(a.shape, str(a.dtype)) for a in avals], _traced_config()], default=repr)
+    return folder / f"{name}-{hashlib.sha256(ident.encode()).hexdigest()[:24]}.jaxexport", ident
+
+
+def _read_kept(path: Path) -> tuple[Any, list[Any]] | None:
+    """(exported program, output recipe) from `path`; None where it is absent or unreadable (then traced again)."""
+    if not path.is_file():
+        return None
+    try:
+        stored = pickle.loads(path.read_bytes())
+        return jax.export.deserialize(bytearray(stored["exported"])), stored["recipe"]
+    except Exception as e:  # a truncated or foreign file: trace again and replace it
+        print(f"xla_cache: {path.name} unreadable ({type(e).__name__}); tracing again", file=sys.stderr)
+        return None
+
+
+def _export_kept(fn: Callable[..., Any], args: tuple[Any, ...], avals: list[jax.ShapeDtypeStruct],
+                 arg_trees: list[Any], path: Path, ident: str) -> tuple[Any, list[Any]] | None:
+    """Trace and export `fn` on `args`' shapes and write it to `path` atomically; None where its output tree cannot
+    be rebuilt without tracing (`_out_recipe`): such a program is compiled as before, not kept."""
+    in_tree, holder = jax.tree.structure(args), []
+
+    def flat(*ls):
+        out = fn(*jax.tree.unflatten(in_tree, ls))
+        flat_out, out_def = jax.tree.flatten(out)
+        holder.append(out_def)
+        return flat_out
+
+    exp = jax.export.export(jax.jit(flat))(*avals)
+    recipe = _out_recipe(holder[0], arg_trees)
+    if recipe is None:
+        return None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tmp.write_bytes(pickle.dumps({"exported": bytes(exp.serialize()), "recipe": recipe, "ident": ident}))
+    os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
+    return exp, recipe
+
+
 def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, donate_argnums: tuple[int, ...] = (),
                     name: str = "program") -> Callable[..., Any]:
     """`jax.jit(fn, donate_argnums=...).lower(*args).compile()`, with the traced program kept on disk beside the XLA
@@ -158,36 +202,12 @@ def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, 
     if folder is None or jax.process_count() > 1 or len(devices) > 1 or _interactive():
         return as_before()
     arg_trees = [jax.tree.structure(a) for a in args]
-    in_tree = jax.tree.structure(args)
     avals = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
-    tree = re.sub(r" at 0x[0-9a-f]+", "", str(in_tree))  # static fields' functions: their code is in the digest
-    ident = json.dumps([name, key, SIM_VERSION, _code_digest(), runlog.versions(), jax.default_backend(), tree,
-                        [(a.shape, str(a.dtype)) for a in avals], _traced_config()], default=repr)
-    path = folder / f"{name}-{hashlib.sha256(ident.encode()).hexdigest()[:24]}.jaxexport"
-    exp, recipe = None, None
-    if path.is_file():
-        try:
-            stored = pickle.loads(path.read_bytes())
-            exp, recipe = jax.export.deserialize(bytearray(stored["exported"])), stored["recipe"]
-        except Exception as e:  # a truncated or foreign file: trace again and replace it
-            print(f"xla_cache: {path.name} unreadable ({type(e).__name__}); tracing again", file=sys.stderr)
-    if exp is None:
-        holder: list[Any] = []
-
-        def flat(*ls):
-            out = fn(*jax.tree.unflatten(in_tree, ls))
-            flat_out, out_def = jax.tree.flatten(out)
-            holder.append(out_def)
-            return flat_out
-
-        exp = jax.export.export(jax.jit(flat))(*avals)
-        recipe = _out_recipe(holder[0], arg_trees)
-        if recipe is None:
-            return as_before()
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        tmp.write_bytes(pickle.dumps({"exported": bytes(exp.serialize()), "recipe": recipe, "ident": ident}))
-        os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
+    path, ident = _kept_path(folder, name, key, args, avals)
+    kept = _read_kept(path) or _export_kept(fn, args, avals, arg_trees, path, ident)
+    if kept is None:
+        return as_before()
+    exp, recipe = kept
     out_tree = _out_tree(recipe, arg_trees)
     starts = np.cumsum([0] + [len(jax.tree.leaves(a)) for a in args])
     donated = tuple(i for a in donate_argnums for i in range(starts[a], starts[a + 1]))
@@ -198,7 +218,6 @@ def compile_program(fn: Callable[..., Any], args: tuple[Any, ...], *, key: Any, 
 
     run.kept = True  # type: ignore[attr-defined]
     return run
-
 
 
 class KeptJit:

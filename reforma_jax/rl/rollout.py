@@ -75,6 +75,30 @@ def training_act(params: ACParams) -> Act:
     return act
 
 
+def _learner_transition(params: ACParams, s: EnvState, s2: EnvState, action: jax.Array, raw: jax.Array,
+                        logp: jax.Array, side_t: jax.Array | None) -> Transition:
+    """The protagonist's [B] transition s → s2 (next_value from s2's pre-reset observation: time limits bootstrap)."""
+    # s_{t+1}'s side input before any auto-reset: its previous state is s_t and its own last action `action`
+    side_next = networks.side_input(params, s.obs[:, :STATE_DIM], action)
+    enc = params.encoder is not None
+    return Transition(obs=s.obs, priv=s.priv, raw_action=raw, log_prob=logp,
+                      value=networks.value(params, s.obs, s.priv, side_t if enc else None), reward=s2.reward,
+                      next_value=networks.value(params, s2.final_obs, s2.final_priv, side_next if enc else None),
+                      terminated=s2.terminated, done=s2.done, side=side_t if enc else None)
+
+
+def _adversary_transition(adv: ACParams, s: EnvState, s2: EnvState, raw_a: jax.Array,
+                          logp_a: jax.Array) -> Transition:
+    """The k adversaries' [k, B/k] transitions s → s2: each sees s_t only and gets −r (zero-sum)."""
+    k = logp_a.shape[0]
+    g = lambda x: group(x, k)  # noqa: E731
+    adv_obs = s.obs[:, :STATE_DIM]
+    return Transition(obs=g(adv_obs), priv=g(s.priv), raw_action=raw_a, log_prob=logp_a,
+                      value=_adv_value(adv, adv_obs, s.priv), reward=-g(s2.reward),
+                      next_value=_adv_value(adv, s2.final_obs[:, :STATE_DIM], s2.final_priv),
+                      terminated=g(s2.terminated), done=g(s2.done))
+
+
 def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array, unroll: int,
             adv: ACParams | None = None, *, frozen_act: Act | CarryAct | None = None,
             alpha: jax.Array | None = None
@@ -99,10 +123,11 @@ def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array,
     def body(carry, key: jax.Array):
         s, c = carry if carried else (carry, None)
         k_p, k_a = jax.random.split(key)
+        tr, tr_adv = None, None
         if carried:
-            (action, c), tr = frozen_act.step(c, s), None
+            action, c = frozen_act.step(c, s)
         elif frozen_act is not None:
-            action, tr = frozen_act(s), None
+            action = frozen_act(s)
         else:
             side_t = _side(params, s)
             action, raw, logp = networks.sample_action(params, s.obs, k_p,
@@ -110,25 +135,11 @@ def collect(env: Env, params: ACParams | None, states: EnvState, key: jax.Array,
         if adv is None:
             s2 = step(s, action, None)
         else:
-            adv_obs = s.obs[:, :STATE_DIM]
-            a_adv, raw_a, logp_a = adversary_act(adv, adv_obs, k_a)
+            a_adv, raw_a, logp_a = adversary_act(adv, s.obs[:, :STATE_DIM], k_a)
             s2 = step(s, action, a_adv)
+            tr_adv = _adversary_transition(adv, s, s2, raw_a, logp_a)
         if frozen_act is None:
-            # s_{t+1}'s side input before any auto-reset: its previous state is s_t and its own last action `action`
-            side_next = networks.side_input(params, s.obs[:, :STATE_DIM], action)
-            enc = params.encoder is not None
-            tr = Transition(obs=s.obs, priv=s.priv, raw_action=raw, log_prob=logp,
-                            value=networks.value(params, s.obs, s.priv, side_t if enc else None), reward=s2.reward,
-                            next_value=networks.value(params, s2.final_obs, s2.final_priv, side_next if enc else None),
-                            terminated=s2.terminated, done=s2.done, side=side_t if enc else None)
-        tr_adv = None
-        if adv is not None:
-            k = logp_a.shape[0]
-            g = lambda x: group(x, k)  # noqa: E731
-            tr_adv = Transition(obs=g(adv_obs), priv=g(s.priv), raw_action=raw_a, log_prob=logp_a,
-                                value=_adv_value(adv, adv_obs, s.priv), reward=-g(s2.reward),
-                                next_value=_adv_value(adv, s2.final_obs[:, :STATE_DIM], s2.final_priv),
-                                terminated=g(s2.terminated), done=g(s2.done))
+            tr = _learner_transition(params, s, s2, action, raw, logp, side_t)
         stats = {"done": s2.done, "terminated": s2.terminated, "return": s2.metrics["last_return"]}
         return ((s2, c) if carried else s2), (tr, tr_adv, stats)
 

@@ -137,8 +137,8 @@ def test_tiny_hover_run_learns(tmp_path):
     ev = jax.jit(lambda k, keys: jnp.mean(tr.evaluate(tr.init(k), keys)))
     untrained = np.array([float(ev(k, train.eval_keys_for(cfg, i)))  # each seed on the run's own episodes
                           for i, k in enumerate(train.seed_keys_for(cfg))])
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(("--xla_backend_opt",
-                                                                                               "--xla_llvm_disable")))
+    suite = ("--xla_backend_opt", "--xla_llvm_disable", "--xla_cpu_use_fusion_emitters", "--xla_cpu_parallel_codegen")
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(suite))
     cmd = [sys.executable, "-m", "reforma_jax.train", "hover", "--method", "ppo", "--preset", "tiny", "--num-envs",
            "128", "--steps", "800000", "--seeds", "2", "--out", str(tmp_path / "learn"), "--no-progress",
            *[a for k, v in sets.items() for a in ("--set", f"{k}={v}")]]

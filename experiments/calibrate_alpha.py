@@ -11,7 +11,7 @@ alpha_calibration.png to --out and prints a table last.
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -21,10 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from reforma_jax import prng, tasks
+from reforma_jax.checkpoint import CheckpointError
 from reforma_jax.config import build_config
 from reforma_jax.policy import act_fn, load_policy
 from reforma_jax.rl import attack, rollout
 from reforma_jax.rundir import RunDir
+from reforma_jax.runlog import write_json
 from reforma_jax.train import run, versions
 from reforma_jax.treeutil import stack
 
@@ -48,9 +50,14 @@ def main() -> None:
     run_dir = Path(args.run_dir) if args.run_dir else Path("/tmp/calib_ppo_hover")
     if not args.run_dir:
         run(build_config(args.preset, {"task": "hover"}), run_dir, progress=False)
-    prot, _ = load_policy(RunDir(run_dir).policy(0))
-    print(f"protagonist loaded from {run_dir} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    env = tasks.make("hover")
+    try:  # the run's own env: its task, controller and physics (a cascade or mjx run is attacked as it trained)
+        task_cfg = RunDir(run_dir).read_config().task_config()
+        prot, _ = load_policy(RunDir(run_dir).policy(0))
+    except CheckpointError as e:  # not a run directory, no exported policy, an invalid config
+        ap.error(str(e))
+    print(f"protagonist loaded from {run_dir} ({time.perf_counter() - t0:.0f} s): {task_cfg.name}, "
+          f"{task_cfg.sim.controller} controller, {task_cfg.sim.physics} physics", flush=True)
+    env = tasks.Env(task_cfg)
     budget = attack.AttackBudget(seeds=args.adv_seeds, iterations=args.adv_iters, envs=args.adv_envs, unroll=32)
     keys = jax.random.split(jax.random.PRNGKey(2026), args.episodes)
     base = float(jnp.mean(jax.jit(lambda k: rollout.episode_returns(env, act_fn(prot), k))(keys)))
@@ -65,9 +72,10 @@ def main() -> None:
     chosen = next((r["alpha"] for r in rows if r["drop"] >= 1 / 3), 0.4)
     res = {"undisturbed_return": base, "rows": rows, "alpha_train": chosen, "rule": "smallest α with drop >= 1/3",
            "adversary_budget": budget.as_dict(),
-           "eval_episodes": args.episodes, "protagonist_run": str(run_dir), "versions": versions(),
+           "eval_episodes": args.episodes, "protagonist_run": str(run_dir),
+           "task": dataclasses.asdict(task_cfg), "versions": versions(),
            "wall_s": time.perf_counter() - t0}
-    (out / "alpha_calibration.json").write_text(json.dumps(res, indent=2))
+    write_json(out / "alpha_calibration.json", res)
     import matplotlib
 
     matplotlib.use("Agg")

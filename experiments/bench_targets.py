@@ -18,6 +18,7 @@ code; nothing but the commands' own output files is read. The targets (all on on
     PYTHONUNBUFFERED=1 python experiments/bench_targets.py --out OUT/after              # this checkout
     PYTHONUNBUFFERED=1 python experiments/bench_targets.py --tree OLD --out OUT/before  # another checkout
     python experiments/bench_targets.py --compare OUT/after/bench_targets.json OUT/before/bench_targets.json
+    python experiments/bench_targets.py --only ppo_1seed,hover_cold,hover_warm --hover-set num_envs=16384 --out B
     python experiments/bench_targets.py --smoke --out /tmp/t --only herd_ratio,attack   # CPU smoke run
 
 Writes `bench_targets.json` under --out after every measurement (a stopped run keeps what it measured) with each
@@ -58,7 +59,8 @@ NEEDS = {"ppo_1seed": ("hover_off",), "hover_cold": ("hover_cold",), "hover_warm
 def commands(args: argparse.Namespace, work: Path) -> dict[str, list[str]]:
     """Each measurement's command line, run in the checkout's root."""
     py, pre = sys.executable, ["--preset", "tiny" if args.smoke else args.preset]
-    hover = [py, "experiments/bench_train.py", "--only-a", "--tasks", "hover", "--steps", f"{args.hover_steps:g}", *pre]
+    hover = [py, "experiments/bench_train.py", "--only-a", "--tasks", "hover", "--steps", f"{args.hover_steps:g}", *pre,
+             *[f"--set={kv}" for kv in args.hover_set]]
     train = [py, "-m", "reforma_jax.train", "hover", *pre, "--seeds", str(args.seeds), "--no-progress", "--no-cache",
              "--steps", f"{args.train_steps:g}"]
     attack = [py, "experiments/profile_attack.py", *(["--policies", "1", "--adversaries", "2", "--envs", "64",
@@ -206,6 +208,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--train-steps", type=float, default=1e7, help="phase-1 env steps per seed of the 10-seed runs")
     ap.add_argument("--adapt-steps", type=float, default=3e6, help="phase-2 env steps per seed of the REFORMA run")
     ap.add_argument("--seeds", type=int, default=10, help="vmapped seeds of the herd and phase-2 runs")
+    ap.add_argument("--hover-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a config override of the three hover runs only (a candidate single-seed preset, e.g. "
+                         "--hover-set num_envs=16384)")
     ap.add_argument("--timeout", type=float, default=600, help="seconds each command may take")
     ap.add_argument("--label", default=None, help="the name of --tree in the table (default: its commit)")
     ap.add_argument("--smoke", action="store_true",

@@ -158,6 +158,17 @@ def table(results: list[dict[str, Any]], labels: list[str]) -> str:
     return "\n".join("| " + " | ".join(r) + " |" for r in rows)
 
 
+def _commit(tree: Path) -> str | None:
+    """The short commit of `tree` where it is a git checkout's root (a folder inside another checkout is not)."""
+    def git(*a: str) -> str:
+        return subprocess.run(["git", "-C", str(tree), *a], capture_output=True, text=True).stdout.strip()
+
+    top = git("rev-parse", "--show-toplevel")
+    if not top or Path(top).resolve() != tree:
+        return None
+    return git("rev-parse", "--short", "HEAD") or None
+
+
 def measure(args: argparse.Namespace) -> dict[str, Any]:
     tree, out = Path(args.tree).resolve(), Path(args.out).resolve()
     wanted = [n.strip() for n in args.only.split(",") if n.strip()] if args.only else [t[0] for t in TARGETS]
@@ -171,9 +182,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     cmds = commands(args, work)
     env = {**os.environ, "PYTHONUNBUFFERED": "1",
            "PYTHONPATH": os.pathsep.join([str(tree), *filter(None, [os.environ.get("PYTHONPATH")])])}
-    commit = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip() or None
-    commit = args.label or commit
+    commit = args.label or _commit(tree)
     res: dict[str, Any] = {"artifact": "bench_targets", "versions": versions(), "tree": str(tree), "commit": commit,
                            "settings": vars(args), "measurements": {}}
     for name in runs:

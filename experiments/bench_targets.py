@@ -37,6 +37,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from bench_train import first_reaching  # the script beside this one (its folder is first on sys.path)
+
 from reforma_jax.runlog import versions, write_json
 
 # (name, what, target, "min" (the measurement must reach it) or "max" (stay within it), unit)
@@ -85,7 +87,7 @@ def _json(path: Path) -> dict[str, Any]:
 
 def _hover(d: Path) -> dict[str, Any]:
     a = _json(d / "bench_train.json")["runs"]["hover_1seed_eval"]
-    hit = next((e for e in a["evals"] if e["return_per_seed"][0] >= 0.88), None)
+    hit = first_reaching(a["evals"])
     return {"env_steps_per_s": a["env_steps_per_s"], "compile_s": a["compile_s"], "train_s": a["train_s"],
             "to_0.88_s": None if hit is None else hit["train_s"],
             "to_0.88_env_steps": None if hit is None else hit["env_steps"], "return": a["normalized_return_mean"]}

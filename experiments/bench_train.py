@@ -35,6 +35,11 @@ from reforma_jax.rundir import RunDir
 from reforma_jax.train import run, versions
 
 
+def first_reaching(evals: list[dict], level: float = 0.88) -> dict | None:
+    """The first evaluation (evals.json's rows) where seed 0's normalized return reaches `level`; None if none does."""
+    return next((e for e in evals if e["return_per_seed"][0] >= level), None)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=float, default=3e7, help="env steps per seed")
@@ -75,7 +80,7 @@ def main() -> None:
         return s
 
     a = go("hover_1seed_eval", task="hover", seeds=1, eval_every=1)
-    hit = next((e for e in a["evals"] if e["return_per_seed"][0] >= 0.88), None)
+    hit = first_reaching(a["evals"])
     if args.only_a:
         reached = (f"0.88 after {hit['env_steps']:,} env steps: {hit['train_s']:.1f} s of compile + training" if hit
                    else "0.88 not reached")
@@ -121,7 +126,7 @@ def warm_start(args: argparse.Namespace) -> None:
             subprocess.run(cmd, check=True, env={**os.environ, "REFORMA_JAX_KEEP_TRACED": keep})
             wall = time.perf_counter() - t0
             a = json.loads((d / "bench_train.json").read_text())["runs"]["hover_1seed_eval"]
-            hit = next((e for e in a["evals"] if e["return_per_seed"][0] >= 0.88), None)
+            hit = first_reaching(a["evals"])
             res["runs"].append({"traced_programs_kept": keep == "1", "cache": start, "process_wall_s": wall,
                                 "compile_s": a["compile_s"], "train_s": a["train_s"], "run_wall_s": a["wall_s"],
                                 "to_0.88_s": hit["train_s"] if hit else None,

@@ -383,11 +383,6 @@ def preset_settings(name: str) -> tuple[AttackBudget, int]:
     return p.budget, p.episodes
 
 
-def budget_text(budget: AttackBudget) -> str:
-    """The budget in words (`attack.budget_text`)."""
-    return attack.budget_text(budget.as_dict())
-
-
 def budget_note(budget: AttackBudget, preset: str, episodes: int, learned: bool = True) -> str | None:
     """What a reader of the results must know where the learned attack is not the paper's (the converged budget,
     `attack.CONVERGED_BUDGET`), or None where it is (or there is no learned condition)."""
@@ -398,7 +393,7 @@ def budget_note(budget: AttackBudget, preset: str, episodes: int, learned: bool 
     c = attack.CONVERGED_BUDGET
     its = [c.iterations, *(it for _, it in c.per_alpha)]
     lo, hi = (n * c.envs * c.unroll / 1e6 for n in (min(its), max(its)))
-    text = (f"note: the learned adversaries' budget is {how} ({budget_text(budget)}), not the paper's "
+    text = (f"note: the learned adversaries' budget is {how} ({attack.budget_text(budget.as_dict())}), not the paper's "
             f"converged one (--preset gpu, rl.attack.CONVERGED_BUDGET: {c.seeds} fresh adversaries, up to "
             f"{c.seeds * c.rounds}, {lo:.1f}M–{hi:.1f}M env steps each by α): the learned rows are not the paper's "
             "protocol (a weaker attack reads higher)")
@@ -489,9 +484,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         ap.error(str(e))
     note = budget_note(budget, preset, episodes, learned=not args.no_learned)
-    print(f"evaluate: preset {preset}, {episodes} episodes per condition" + (
-        "" if args.no_learned or note else f"; learned adversaries: the paper's budget, {budget_text(budget)}"),
-          flush=True)
+    paper_budget = f"; learned adversaries: the paper's budget, {attack.budget_text(budget.as_dict())}"
+    print(f"evaluate: preset {preset}, {episodes} episodes per condition"
+          + ("" if args.no_learned or note else paper_budget), flush=True)
     if note:
         print(note, flush=True)
     try:

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import SUITE_XLA_FLAGS  # the suite's compile flags, which this test's subprocess drops
 
 from reforma_jax import checkpoint, runlog, train
 from reforma_jax.config import build_config, parse_value
@@ -137,8 +138,7 @@ def test_tiny_hover_run_learns(tmp_path):
     ev = jax.jit(lambda k, keys: jnp.mean(tr.evaluate(tr.init(k), keys)))
     untrained = np.array([float(ev(k, train.eval_keys_for(cfg, i)))  # each seed on the run's own episodes
                           for i, k in enumerate(train.seed_keys_for(cfg))])
-    suite = ("--xla_backend_opt", "--xla_llvm_disable", "--xla_cpu_use_fusion_emitters", "--xla_cpu_parallel_codegen")
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(suite))
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in SUITE_XLA_FLAGS)
     cmd = [sys.executable, "-m", "reforma_jax.train", "hover", "--method", "ppo", "--preset", "tiny", "--num-envs",
            "128", "--steps", "800000", "--seeds", "2", "--out", str(tmp_path / "learn"), "--no-progress",
            *[a for k, v in sets.items() for a in ("--set", f"{k}={v}")]]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -130,8 +131,15 @@ def _curve_estimate(ctx: Context, cfg: TrainConfig, alpha: float) -> tuple[float
     return train + score + c, c
 
 
-def _timings_path(ctx: Context) -> Path:
+def timings_path(ctx: Context) -> Path:
+    """DIR/timings.json: each finished unit's seconds, and `<key>:partial` for the time of one stopped part-way."""
     return ctx.out / "timings.json"
+
+
+def read_timings(ctx: Context) -> dict[str, float]:
+    """DIR/timings.json's times ({} before the first unit finishes)."""
+    path = timings_path(ctx)
+    return json.loads(path.read_text()) if path.is_file() else {}
 
 
 def _left(times: dict[str, float], stage: str, u: Unit) -> float:

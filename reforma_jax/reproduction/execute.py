@@ -3,7 +3,6 @@ DIR/timings.json; and the plan printed with its estimates (`--dry-run`)."""
 
 from __future__ import annotations
 
-import json
 import sys
 import threading
 import time
@@ -17,8 +16,9 @@ from reforma_jax.reproduction.context import (
 )
 from reforma_jax.reproduction.estimates import (
     DEVICE_NAMES,
-    _timings_path,
     expected,
+    read_timings,
+    timings_path,
 )
 
 
@@ -74,7 +74,7 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
     the stage that can be prepared compiles in a thread while one runs."""
     from tqdm import tqdm
 
-    times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
+    times = read_timings(ctx)
     computed: list[str] = []
     for stage in dict.fromkeys(u.stage for u in units):
         todo = [u for u in units if u.stage == stage]
@@ -102,11 +102,11 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
                 except (Stopped, KeyboardInterrupt):
                     if not u.derived:  # the time a unit stopped part-way took counts when it finishes
                         times[key + ":partial"] = times.get(key + ":partial", 0.0) + time.perf_counter() - t0
-                        runlog.write_json(_timings_path(ctx), times)
+                        runlog.write_json(timings_path(ctx), times)
                     raise
                 if not u.derived:
                     times[key] = times.pop(key + ":partial", 0.0) + time.perf_counter() - t0
-                    runlog.write_json(_timings_path(ctx), times)
+                    runlog.write_json(timings_path(ctx), times)
                     computed.append(key)
                     ctx.finished_units += 1
                 bar.update(base + est[u.name] - bar.n)
@@ -117,7 +117,7 @@ def execute(ctx: Context, units: list[Unit], progress: bool = True) -> dict[str,
 
 
 def dry_run(ctx: Context, units: list[Unit]) -> str:
-    times = json.loads(_timings_path(ctx).read_text()) if _timings_path(ctx).is_file() else {}
+    times = read_timings(ctx)
     lines = [f"plan: preset {ctx.preset.name}, controllers {', '.join(ctx.controllers)}, physics {ctx.physics}, tasks "
              f"{', '.join(ctx.tasks)}, out {ctx.out} (estimated device seconds on {DEVICE_NAMES[ctx.backend]}"
              f"{', each unit compiled while the one before runs' if ctx.ahead else ''}; 'measured' where "

@@ -24,6 +24,7 @@ from reforma_jax.reproduction.context import (
     table4_config,
     table_runs,
 )
+from reforma_jax.reproduction.estimates import read_timings
 from reforma_jax.reproduction.units import (
     _evaluate,
     group_budgets,
@@ -219,7 +220,7 @@ def write_report(ctx: Context) -> None:
     for png in ("figures/fig3_alpha_sweep.png", "figures/fig4_latent_gate.png"):
         if (ctx.out / png).is_file():
             lines += [f"![{Path(png).stem}]({png})", ""]
-    times = json.loads((ctx.out / "timings.json").read_text()) if (ctx.out / "timings.json").is_file() else {}
+    times = read_timings(ctx)
     if times:
         lines += ["## Device time per stage (measured, seconds)", "",
                   "| stage | units finished | seconds (with the time of units stopped part-way) |", "|---|---|---|"]

@@ -6,9 +6,9 @@ import tempfile
 
 # Compile fast, run slower: the suite is dominated by XLA:CPU compiling tiny programs, and LLVM's optimization
 # passes are most of that (a herd test: 70 s → 47 s cold). XLA:CPU's older loop emitters, and its LLVM module in one
-# piece, compile these programs faster still (the reproduce test's tiny plan: 249 s → 164 s on 2 cores, a ROLAH
-# chunk 21.9 s → 15.7 s, its run time the same). Set before JAX initializes its backend; subprocesses (the notebook
-# kernels, the sharded worker, the CLI) inherit it.
+# piece, compile these programs faster still (the reproduce test's tiny plan: 249 s → 164 s on 2 cores, BENCHMARKS
+# "Test suite"). Set before JAX initializes its backend; subprocesses (the notebook kernels, the sharded worker, the
+# CLI) inherit it.
 SUITE_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
                    "--xla_cpu_use_fusion_emitters=false", "--xla_cpu_parallel_codegen_split_count=1")
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *SUITE_XLA_FLAGS]).strip()

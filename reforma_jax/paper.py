@@ -406,6 +406,27 @@ def _devices(res: dict[str, Any]) -> str:
     return ", ".join(res.get("evaluated_on") or v.get("devices", [])[:1])
 
 
+def physics_check_md(res: dict[str, Any]) -> str:
+    """The physics check's table (`reproduction.writers.write_physics_check`'s result)."""
+    own, other = res["own_physics"], res["other_physics"]
+
+    def std4(x: float | None) -> str:  # the differences are small: one more digit than the tables'
+        return "–" if x is None or not np.isfinite(x) else f"{x:.4f}"
+
+    lines = [f"# The physics check: {res['controller']}-{res['task']} policies under {other} beside {own}", "",
+             f"Each method's final policies, trained with `physics=\"{own}\"`, evaluated again under "
+             f"`physics=\"{other}\"` on the same {res['episodes']} episodes per seed (evaluation seed "
+             f"{res['eval_seed']}). diff = {other} − {own}, seed by seed: mean ± sample std (ddof = 1) and a paired "
+             "t-test; seed std: the sample std of the own returns across policy seeds. Within seed noise: |mean diff| "
+             "≤ seed std. random: the mean of randomX, randomY and randomZ, seed by seed.", "",
+             f"| method | condition | seeds | {own} | {other} | diff | paired p | seed std | within seed noise |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['method']} | {r['condition']} | {r['seeds']} | {r['own_mean']:.4f} | {r['other_mean']:.4f} | "
+              f"{r['diff']:+.4f} ± {std4(r['diff_std'])} | {_p(r['paired_p'])} | {std4(r['seed_std'])} | "
+              f"{'yes' if r['within_seed_noise'] else 'no'} |" for r in res["rows"]]
+    return "\n".join(lines) + "\n"
+
+
 def table4_header(res: dict[str, Any]) -> str:
     s, b = res["settings"], res["settings"]["attack_budget"]
     how = s["controller"] + (f", {s['physics']} physics" if s.get("physics") else "")  # older results: no physics

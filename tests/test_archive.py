@@ -96,6 +96,32 @@ def test_a_fresh_dir_finds_every_kept_run_and_unit(kept, tmp_path, capsys):
     assert archive.device_seconds(repo)["commands"] == 2
 
 
+def test_the_physics_check_flies_the_kept_policies_under_mjx(kept, tmp_path, capsys):
+    """--only physics from kept results: the run is not trained again; its own (rigid) units are the evaluate
+    stage's, found; the mjx units are new, on the same episodes; the table pairs them seed by seed; a second command
+    computes nothing."""
+    out, repo, _ = kept
+    args = [*ARGS[:ARGS.index("--only")], "--only", "physics", *ARGS[ARGS.index("--only") + 2:]]
+    fresh = tmp_path / "fresh"
+    capsys.readouterr()
+    assert reproduce.main(["--out", str(fresh), "--kept", str(repo), *args]) == 0
+    text = capsys.readouterr().out
+    assert _plan_rows(text)["train"] == (1, 0) and _plan_rows(text)["physics"] == (2, 2), text  # the run and the table
+    # 4 conditions × 2 seeds under mjx; the rigid ones were kept
+    assert re.search(r": 1 unit\(s\) computed, 8 new result\(s\) kept, [1-9]\d* found in the store", text), text
+    res = json.loads((fresh / "tables" / "physics_check.json").read_text())
+    assert (res["own_physics"], res["other_physics"], res["task"]) == ("rigid", "mjx", "hover")
+    assert [r["condition"] for r in res["rows"]] == [*reproduce.PHYSICS_CHECK, "random"]
+    (table,) = json.loads((out / "tables" / "table2_hover.json").read_text())["runs"]
+    for r in res["rows"][:-1]:
+        assert r["own_per_seed"] == table["conditions"][r["condition"]]["per_seed"], r["condition"]
+        assert r["other_per_seed"] != r["own_per_seed"]  # another program: float32 differs in the last digits
+    assert all(abs(r["diff"]) < 5e-3 for r in res["rows"])  # the closed form is mjx.step to float32's reach
+    assert "| ppo | random | 2 |" in (fresh / "tables" / "physics_check.md").read_text()
+    assert reproduce.main(["--out", str(fresh), "--kept", str(repo), *args]) == 0
+    assert re.search(r": 0 unit\(s\) computed, 0 new result\(s\) kept", capsys.readouterr().out)
+
+
 def test_what_is_not_current_computes_again(kept, tmp_path, capsys):
     """Kept results are found by the digests of their determinants: a changed setting, a run of another simulator
     version and units of another store version are not used."""

@@ -235,3 +235,26 @@ def test_the_presets_table4_grid_is_the_papers():
 
     assert protocol.TABLE4_GRID == tuple(paper.TABLE4_PAPER)
     assert protocol.PRESETS["gpu"].table4_grid == protocol.TABLE4_GRID
+
+
+def test_the_physics_check_pairs_seeds_and_reads_noise_by_its_rule():
+    """The physics stage's row (reproduction.writers.physics_row): the paired difference other − own seed by seed, a
+    paired t-test, the own returns' spread across seeds (ddof = 1); within seed noise iff |mean diff| ≤ that spread;
+    the table prints each row with its rule."""
+    from scipy import stats
+
+    from reforma_jax.reproduction.writers import physics_row
+
+    own = np.array([0.80, 0.84, 0.78, 0.82])
+    close = own + np.array([0.001, -0.002, 0.0015, 0.0])
+    r = physics_row("ppo", "none", own, close)
+    assert r["diff"] == pytest.approx(np.mean(close - own)) and r["diff_std"] == pytest.approx(np.std(close - own, ddof=1))
+    assert r["seed_std"] == pytest.approx(np.std(own, ddof=1)) and r["within_seed_noise"]
+    assert r["paired_p"] == pytest.approx(stats.ttest_rel(close, own).pvalue)
+    far = physics_row("ppo", "none", own, own - 0.05)  # a shift larger than the seeds' spread (0.026)
+    assert not far["within_seed_noise"] and far["diff"] == pytest.approx(-0.05)
+    assert np.isnan(far["paired_p"])  # a constant difference: no t statistic
+    md = paper.physics_check_md({"own_physics": "rigid", "other_physics": "mjx", "controller": "parity",
+                                 "task": "hover", "episodes": 8, "eval_seed": 1, "rows": [r, far]})
+    assert "| method | condition | seeds | rigid | mjx |" in md and "diff = mjx − rigid" in md
+    assert md.count("| ppo | none | 4 |") == 2 and "| yes |" in md and "| no |" in md

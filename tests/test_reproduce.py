@@ -1,5 +1,5 @@
 """The one command (reforma_jax/reproduce.py), end to end on the tiny preset and one controller: Tables II and IV,
-Fig. 3 and the report; every artifact is written, and a second run computes nothing.
+Fig. 3, the physics check and the report; every artifact is written, and a second run computes nothing.
 
 Narrower than the full tiny plan (`python -m reforma_jax.reproduce --out DIR --preset tiny --controllers parity`)
 in two ways, both for the suite's time on 2 cores, where compiling is most of the cost (about a minute per program):
@@ -64,7 +64,10 @@ def test_every_artifact_and_nothing_twice(paper_dir, capsys):
     # Table IV's tiny row is Table II's ROLAH run and its conditions a subset of the suite's, and Fig. 3's tiny α
     # (1 and 1.5 × α_train) are the suite's learned conditions (a unit is its α): found, not computed; so are their
     # curves, which the budgets stage runs
-    assert {k.split("/")[0] for k in timings} == {"train", "budgets", "evaluate"}
+    assert {k.split("/")[0] for k in timings} == {"train", "budgets", "evaluate", "physics"}
+    check = json.loads((paper_dir / "tables" / "physics_check.json").read_text())
+    assert [r["method"] for r in check["rows"]] == [m for m in METHODS for _ in range(5)]  # 4 conditions, random
+    assert "# The physics check" in report
     assert "# The learned attack's budgets (SPEC §8)" in report
 
     assert reproduce.main(["--out", str(paper_dir), *ARGS]) == 0

@@ -16,13 +16,18 @@ from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rundir import RunDir
 from reforma_jax.store import Store, digest
 
-STAGES = ("train", "budgets", "evaluate", "tables", "table4", "fig3", "fig4", "report")
+STAGES = ("train", "budgets", "evaluate", "physics", "tables", "table4", "fig3", "fig4", "report")
 
 
 # --only also takes a table or figure, which selects the stages it needs (and, for table2/3, its task); a stage that
 # attacks with the budgets stage's budgets (evaluate, fig3) always brings it
 ONLY = {"table2": ("train", "budgets", "evaluate", "tables"), "table3": ("train", "budgets", "evaluate", "tables"),
-        "table4": ("table4",), "fig3": ("train", "budgets", "fig3"), "fig4": ("train", "fig4")}
+        "table4": ("table4",), "fig3": ("train", "budgets", "fig3"), "fig4": ("train", "fig4"),
+        "physics": ("train", "physics")}
+
+# The physics check (SPEC §12): the conditions on which the first controller's hover policies are evaluated again
+# under the other physics (mjx.step for runs trained on the closed form), paired seed by seed with their own
+PHYSICS_CHECK = ("none", "randomX", "randomY", "randomZ")
 
 
 def device_of(backend: str, kind: str = "") -> str:
@@ -138,6 +143,18 @@ def run_of(ctx: Context, controller: str, task: str, method: str) -> tuple[Train
 def table_runs(ctx: Context) -> dict[tuple[str, str, str], tuple[TrainConfig, Path]]:
     """{(controller, task, method): (config, run dir)} of Tables II–III."""
     return {(c, t, m): run_of(ctx, c, t, m) for c in ctx.controllers for t in ctx.tasks for m in ctx.methods}
+
+
+def other_physics(physics: str) -> str:
+    """The physics a run's policies are checked under: the other of PHYSICS (rigid ↔ mjx)."""
+    return "mjx" if physics == "rigid" else "rigid"
+
+
+def physics_runs(ctx: Context) -> dict[tuple[str, str, str], tuple[TrainConfig, Path]]:
+    """{(controller, task, method): (config, run dir)} the physics check evaluates: the first controller's hover
+    runs (the paper's environment with the default --controllers), every method; the first task without hover."""
+    task = "hover" if "hover" in ctx.tasks else ctx.tasks[0]
+    return {(ctx.controllers[0], task, m): run_of(ctx, ctx.controllers[0], task, m) for m in ctx.methods}
 
 
 def fig3_methods() -> tuple[str, ...]:

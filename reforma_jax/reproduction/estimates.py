@@ -96,6 +96,18 @@ def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, floa
     return len(new_fixed) * clean + sum(_attack_estimate(ctx, cfg, a, b) for a in new_learned) + c, c
 
 
+def _physics_estimate(ctx: Context, cfg: TrainConfig, fixed: tuple[str, ...], d: Path) -> tuple[float, float]:
+    """(seconds, of which compiling) of the physics check on run `d`: its clean conditions under the run's own physics
+    where no earlier unit of the plan evaluates them (the evaluate stage does), and under the other physics with its
+    own program per policy shape. "eval" is a mjx.step rate (above): the other physics of a closed-form run."""
+    own, _ = _eval_estimate(ctx, cfg, [], fixed, d, ctx.preset.budget)
+    clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / _rates(ctx)["eval"]
+    shape = ("physics", cfg.task, cfg.controller, cfg.physics, cfg.spec.adaptation, cfg.seeds)
+    c = 0.0 if shape in ctx.counted else _rates(ctx)["eval_compile"]
+    ctx.counted.add(shape)
+    return own + len(fixed) * clean + c, c
+
+
 def _attack_estimate(ctx: Context, cfg: TrainConfig, alpha: float, budget: AttackBudget) -> float:
     """Seconds of one learned condition at α for every seed of `cfg`, compile excluded: one round at α's budget and,
     where the budget allows further rounds, FURTHER_ROUNDS of that."""

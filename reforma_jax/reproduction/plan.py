@@ -13,6 +13,7 @@ from reforma_jax.reproduction.context import (
     derived,
     fig3_conditions,
     fig3_methods,
+    physics_runs,
     run_dir,
     run_label,
     run_of,
@@ -28,6 +29,7 @@ from reforma_jax.reproduction.units import (
     add_curve,
     curve_unit,
     eval_unit,
+    physics_unit,
     table4_budget,
     train_unit,
 )
@@ -36,6 +38,7 @@ from reforma_jax.reproduction.writers import (
     write_attack_budgets,
     write_fig3,
     write_fig4,
+    write_physics_check,
     write_report,
     write_suite_table,
     write_table4,
@@ -48,6 +51,8 @@ def _train_units(ctx: Context, stages: tuple[str, ...], runs: dict) -> tuple[lis
     fig4) and their run directories."""
     c0 = ctx.controllers[0]
     needed = dict(runs) if {"tables", "evaluate"} & set(stages) or set(stages) <= {"train", "report"} else {}
+    if "physics" in stages:
+        needed.update(physics_runs(ctx))
     if "fig3" in stages:
         needed.update({(c0, t, m): run_of(ctx, c0, t, m) for t in ctx.tasks for m in fig3_methods()})
     if "fig4" in stages and "gate" in ctx.tasks:
@@ -125,13 +130,17 @@ def _figure_units(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
 
 def plan(ctx: Context, stages: tuple[str, ...]) -> list[Unit]:
     """Every unit that `stages` need, in the order they run: training, the budgets' curves, the evaluations, the
-    tables, Table IV, the figures and the report."""
+    physics check, the tables, Table IV, the figures and the report."""
     runs = table_runs(ctx)
     fixed, learned = suite_conditions()
     units, planned = _train_units(ctx, stages, runs) if "train" in stages else ([], set())
     units += _budget_units(ctx, stages, runs, learned)
     if "evaluate" in stages:
         units += [eval_unit(ctx, cfg, d, f"{'-'.join(k)}", fixed, learned, "evaluate") for k, (cfg, d) in runs.items()]
+    if "physics" in stages:
+        units += [physics_unit(ctx, cfg, d, f"{'-'.join(k)}-{cfg.physics}-and-other")
+                  for k, (cfg, d) in physics_runs(ctx).items()]
+        units.append(derived("physics", "physics_check", lambda: write_physics_check(ctx)))
     if "tables" in stages:
         units += [derived("tables", paper.table_name(t, c), lambda c=c, t=t: write_suite_table(ctx, c, t))
                   for c in ctx.controllers for t in ctx.tasks]

@@ -14,11 +14,13 @@ import numpy as np
 from reforma_jax import convergence, evaluate
 from reforma_jax.config import TrainConfig
 from reforma_jax.reproduction.context import (
+    PHYSICS_CHECK,
     Context,
     Stopped,
     Unit,
     _finished,
     _kept_only,
+    other_physics,
     run_dir,
     run_label,
 )
@@ -26,6 +28,7 @@ from reforma_jax.reproduction.estimates import (
     _attack_estimate,
     _curve_estimate,
     _eval_estimate,
+    _physics_estimate,
     _train_estimate,
 )
 from reforma_jax.rl.attack import AttackBudget, alpha_key
@@ -149,6 +152,36 @@ def eval_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str, fixed: tuple[
     t, c = _eval_estimate(ctx, cfg, learned, fixed, d, budget(True))
     return Unit(stage, label, t, lambda: _conditions_done(ctx, d, fixed, learned, budget(False)), run,
                 prepare=prepare, speculate=speculate, compile=c)
+
+
+def physics_configs(cfg: TrainConfig) -> tuple[TrainConfig, TrainConfig]:
+    """(the run's config, the same under the other physics): the two envs the physics check evaluates a run in."""
+    return cfg, dataclasses.replace(cfg, physics=other_physics(cfg.physics))
+
+
+def physics_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str) -> Unit:
+    """The physics check of run `d` (SPEC §12): its policies on PHYSICS_CHECK's clean conditions under its own
+    physics (the evaluate stage's units, found) and under the other, on the same episodes, each a unit of the store."""
+    fixed, budget = PHYSICS_CHECK, ctx.preset.budget
+
+    def pending() -> int:
+        c, policies = evaluate.load_run(d)
+        return sum(evaluate.pending_units(x.task_config(), policies, Store(ctx.store.root),
+                                          **_eval_kw(ctx, fixed, [], budget)) for x in physics_configs(c))
+
+    def run(_progress: Callable[[float], None]) -> None:
+        c, policies = evaluate.load_run(d)
+        for x in physics_configs(c):
+            _evaluate(ctx, x, policies, fixed, [], ctx.store, budget)
+
+    def prepare() -> None:
+        if _finished(d):
+            c, policies = evaluate.load_run(d)
+            for x in physics_configs(c):
+                evaluate.prepare_evaluation(x.task_config(), policies, **_eval_kw(ctx, fixed, [], budget))
+
+    t, c = _physics_estimate(ctx, cfg, fixed, d)
+    return Unit("physics", label, t, lambda: _finished(d) and pending() == 0, run, prepare=prepare, compile=c)
 
 
 @functools.lru_cache(maxsize=2)

@@ -248,7 +248,8 @@ def test_the_physics_check_pairs_seeds_and_reads_noise_by_its_rule():
     own = np.array([0.80, 0.84, 0.78, 0.82])
     close = own + np.array([0.001, -0.002, 0.0015, 0.0])
     r = physics_row("ppo", "none", own, close)
-    assert r["diff"] == pytest.approx(np.mean(close - own)) and r["diff_std"] == pytest.approx(np.std(close - own, ddof=1))
+    assert r["diff"] == pytest.approx(np.mean(close - own))
+    assert r["diff_std"] == pytest.approx(np.std(close - own, ddof=1))
     assert r["seed_std"] == pytest.approx(np.std(own, ddof=1)) and r["within_seed_noise"]
     assert r["paired_p"] == pytest.approx(stats.ttest_rel(close, own).pvalue)
     far = physics_row("ppo", "none", own, own - 0.05)  # a shift larger than the seeds' spread (0.026)

@@ -259,7 +259,8 @@ def write_report(ctx: Context) -> None:
              f"{', '.join(runlog.versions()['devices'])}.", ""]
     for f in sorted((ctx.out / "tables").glob("table[23]_*.md")):
         lines += [f.read_text(), f"![{f.stem}](tables/{f.stem}.png)", ""]
-    for name in ("tables/attack_budgets.md", "tables/physics_check.md", "tables/table4_hover.md", "figures/fig3_alpha_sweep.md"):
+    for name in ("tables/attack_budgets.md", "tables/physics_check.md", "tables/table4_hover.md",
+                 "figures/fig3_alpha_sweep.md"):
         if (ctx.out / name).is_file():
             lines += [(ctx.out / name).read_text(), ""]
     for png in ("figures/fig3_alpha_sweep.png", "figures/fig4_latent_gate.png"):

@@ -12,7 +12,10 @@ times, from jax.monitoring's duration events and around the cache's own steps:
     installed, else zlib: `compressor`; `--zlib` makes it zlib); `zstd_would_s` is zstandard's time on the same
     bytes, where zstandard is installed;
   - export: the kept traced programs (`xla_cache.compile_program`): tracing, lowering, exporting and writing them
-    (its tracing and lowering are in trace and lower too).
+    (its tracing and lowering are in trace and lower too), of which export serialize is the serialization and
+    export write the file's write;
+  - REFORMA_JAX_KEEP_TRACED=0 in the environment keeps no traced program: the cold start's cost of the XLA cache
+    alone.
 
 The event sums cover every program the process compiles (the envs' setup programs as well as the chunk and the
 evaluation) and overlap where two compile at once (on an accelerator the evaluation compiles beside the chunk), so
@@ -42,7 +45,7 @@ EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
           "/jax/core/compile/backend_compile_duration": "backend_compile_s"}
 COLUMNS = ("compile_s", "trace_s", "lower_s", "backend_compile_s", "cache_write_s", "compress_s", "bytes",
-           "zstd_would_s", "export_s")
+           "zstd_would_s", "export_s", "export_serialize_s", "export_write_s")
 
 
 def _timed(obj, name: str, acc: dict, key: str, on_call=None) -> None:
@@ -77,6 +80,25 @@ def child(args: argparse.Namespace) -> None:
     _timed(compilation_cache, "put_executable_and_time", acc, "cache_write_s")
     _timed(compilation_cache, "compress_executable", acc, "compress_s", on_call=raw.append)
     _timed(xla_cache, "_export_kept", acc, "export_s")
+    _timed(jax.export.Exported, "serialize", acc, "export_serialize_s")  # within export_s
+    write = xla_cache.runlog.write_atomic  # the kept program's file: the writes that `_export_kept` makes
+    export_kept = xla_cache._export_kept
+
+    def kept_write(*a, **k):
+        t = time.perf_counter()
+        try:
+            return write(*a, **k)
+        finally:
+            acc["export_write_s"] += time.perf_counter() - t
+
+    def export_with_timed_write(*a, **k):
+        xla_cache.runlog.write_atomic = kept_write
+        try:
+            return export_kept(*a, **k)
+        finally:
+            xla_cache.runlog.write_atomic = write
+
+    xla_cache._export_kept = export_with_timed_write
     if args.zlib:  # what jax's cache does where zstandard is not installed
         compilation_cache.zstandard = None
         if hasattr(compilation_cache, "zstd"):

@@ -96,6 +96,27 @@ def test_a_fresh_dir_finds_every_kept_run_and_unit(kept, tmp_path, capsys):
     assert archive.device_seconds(repo)["commands"] == 2
 
 
+def test_kept_results_survive_a_commit_and_a_fresh_clone(kept, tmp_path, capsys):
+    """What the repository keeps is what git keeps: the kept folder committed under this project's .gitignore and
+    cloned again holds every file byte for byte, and a reproduction continued from the clone computes nothing."""
+    import subprocess
+
+    _, repo, _ = kept
+    src, clone = tmp_path / "src", tmp_path / "clone"
+    shutil.copytree(repo.parent.parent, src)  # the repository: experiments/results/...
+    shutil.copy(Path(__file__).resolve().parents[1] / ".gitignore", src / ".gitignore")
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-c", "init.defaultBranch=main"]
+    for argv in (["init", "-q"], ["add", "-A"], ["commit", "-q", "-m", "kept results"]):
+        subprocess.run([*git, *argv], cwd=src, check=True, capture_output=True)
+    subprocess.run([*git, "clone", "-q", str(src), str(clone)], check=True, capture_output=True)
+    kept_files = {k: v[0] for k, v in _snapshot(repo).items()}
+    assert {k: v[0] for k, v in _snapshot(clone / "experiments" / "results").items()} == kept_files
+    capsys.readouterr()
+    assert reproduce.main(["--out", str(tmp_path / "fresh"), "--kept", str(clone / "experiments" / "results"),
+                           *ARGS]) == 0
+    assert re.search(r": 0 unit\(s\) computed, 0 new result\(s\) kept", capsys.readouterr().out)
+
+
 def test_the_physics_check_flies_the_kept_policies_under_mjx(kept, tmp_path, capsys):
     """--only physics from kept results: the run is not trained again; its own (rigid) units are the evaluate
     stage's, found; the mjx units are new, on the same episodes; the table pairs them seed by seed; a second command

@@ -1,14 +1,16 @@
 """Trained policies flown under both physics: the closed-form rigid body (`physics="rigid"`, the default) and
-`mjx.step` (`physics="mjx"`, MuJoCo's general pipeline), on the same evaluation episodes.
+`mjx.step` (`physics="mjx"`, MuJoCo's general pipeline), on the same evaluation episodes: the physics stage of
+`python -m reforma_jax.reproduce` (SPEC §12) for any runs, outside a reproduction.
 
-Each run's policies are evaluated deterministically under each physics on the undisturbed and the random conditions
-(evaluate.py's clean evaluation, common random numbers); per run and condition it reports the paired difference
-mjx − rigid over policy seeds (mean, sample std, paired t-test) beside the spread across seeds of the returns
-themselves, which is the noise a physics difference has to stay within. The units are kept in the result store like
-the evaluation's (keyed by the env, its physics included), so a stopped check resumes.
+Each run's policies are evaluated deterministically under their own physics and the other on the undisturbed and the
+random conditions (evaluate.py's clean evaluation, common random numbers); per run and condition it reports the
+paired difference other − own over policy seeds (mean, sample std, paired t-test) beside the spread across seeds of
+the returns themselves, which is the noise a physics difference has to stay within (`paper.physics_rows`, the
+stage's). The units are kept in the result store like the evaluation's (keyed by the env, its physics included), so
+a stopped check resumes, and a reproduction's store already holds the stage's.
 
     python experiments/physics_check.py experiments/results/policies/<run> [<run> ...] [--episodes 1024]
-    python experiments/physics_check.py DIR/runs/* --store DIR/store --out DIR/tables/physics_check
+    python experiments/physics_check.py DIR/runs/* --store DIR/store --out physics_check_runs
 
 Writes OUT.json and OUT.md (default: physics_check under $OUT or the working folder).
 """
@@ -16,63 +18,37 @@ Writes OUT.json and OUT.md (default: physics_check under $OUT or the working fol
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from scipy import stats as sps
-
-from reforma_jax import evaluate, runlog
+from reforma_jax import evaluate, paper, runlog
 from reforma_jax.checkpoint import CheckpointError
-from reforma_jax.stats import sample_std
+from reforma_jax.reproduction.units import physics_configs
 from reforma_jax.store import Store
-
-CONDITIONS = ("none", "randomX", "randomY", "randomZ")
-PHYSICS = ("rigid", "mjx")
-
-
-def paired(rigid: list[float], mjx: list[float]) -> dict[str, Any]:
-    """mjx − rigid over policy seeds [S]: mean, sample std and the paired t-test's p (None with fewer than 2 seeds
-    or no spread), beside the sample std of the rigid returns across seeds (the seed noise)."""
-    r, m = np.asarray(rigid, np.float64), np.asarray(mjx, np.float64)
-    d = m - r
-    p = None
-    if d.size > 1 and np.std(d) > 0:
-        p = float(sps.ttest_rel(m, r).pvalue)
-    return {"rigid": r.tolist(), "mjx": m.tolist(), "diff_mean": float(d.mean()), "diff_std": sample_std(d),
-            "paired_p": p, "seed_std": sample_std(r), "max_abs_diff": float(np.abs(d).max())}
 
 
 def check_run(run_dir: Path, *, episodes: int, seed: int, store: Store, log: Any = print) -> dict[str, Any]:
-    """One run's policies under both physics on CONDITIONS: {"run", "task", "method", "controller", "seeds",
-    "conditions": {name: `paired`}}."""
+    """One run's policies under both physics on `paper.PHYSICS_CHECK`: {"run", "task", "method", "controller",
+    "own_physics", "other_physics", "seeds", "rows": `paper.physics_rows`}."""
     cfg, policies = evaluate.load_run(run_dir)
-    base = cfg.task_config()
-    per = {}
-    for physics in PHYSICS:
-        tc = dataclasses.replace(base, sim=dataclasses.replace(base.sim, physics=physics))
-        per[physics] = evaluate.evaluate_policies(tc, policies, episodes=episodes, seed=seed, fixed=CONDITIONS,
-                                                  learned=None, store=store, log=log)
-    out = {name: paired(per["rigid"][name], per["mjx"][name]) for name in CONDITIONS}
+    own, other = (evaluate.evaluate_policies(x.task_config(), policies, episodes=episodes, seed=seed,
+                                             fixed=paper.PHYSICS_CHECK, learned=None, store=store, log=log)
+                  for x in physics_configs(cfg))
+    label = f"{cfg.task}/{cfg.method}/{cfg.controller}"
     return {"run": run_dir.name, "task": cfg.task, "method": cfg.method, "controller": cfg.controller,
-            "trained_physics": cfg.physics, "seeds": evaluate.seed_count(policies), "conditions": out}
+            "own_physics": cfg.physics, "other_physics": physics_configs(cfg)[1].physics,
+            "seeds": evaluate.seed_count(policies), "rows": paper.physics_rows(label, own, other)}
 
 
 def markdown(res: dict[str, Any]) -> str:
-    """One row per run and condition: means under each physics, the paired difference and the seed noise."""
-    head = ("| run | condition | rigid | mjx | mjx − rigid (mean ± sample std) | paired p | seed std (rigid) |\n"
-            "|---|---|---|---|---|---|---|")
-    rows = []
-    for r in res["runs"]:
-        for name, c in r["conditions"].items():
-            p = "–" if c["paired_p"] is None else f"{c['paired_p']:.2g}"
-            rows.append(f"| {r['task']}/{r['method']}/{r['controller']} | {name} | {np.mean(c['rigid']):.4f} | "
-                        f"{np.mean(c['mjx']):.4f} | {c['diff_mean']:+.4f} ± {c['diff_std']:.4f} | {p} | "
-                        f"{c['seed_std']:.4f} |")
-    return "\n".join([head, *rows]) + "\n"
+    """`paper.physics_check_md` over every run's rows (labelled task/method/controller)."""
+    runs = res["runs"]
+    one = lambda k: ", ".join(sorted({r[k] for r in runs}))  # noqa: E731
+    return paper.physics_check_md({"controller": one("controller"), "task": one("task"), "own_physics": one(
+        "own_physics"), "other_physics": one("other_physics"), "episodes": res["settings"]["episodes"],
+        "eval_seed": res["settings"]["seed"], "rows": [row for r in runs for row in r["rows"]]})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,7 +72,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {d}: {e}", file=sys.stderr)
             return 2
         runlog.write_json(f"{args.out}.json", res)
-    Path(f"{args.out}.md").write_text(markdown(res))
+    trained = sorted({r["own_physics"] for r in res["runs"]})
+    if len(trained) > 1:
+        print(f"error: the runs were trained on different physics ({', '.join(trained)}): check each physics' runs "
+              "in a command of their own", file=sys.stderr)
+        return 2
+    runlog.write_atomic(f"{args.out}.md", markdown(res))
     print(markdown(res), end="")
     return 0
 

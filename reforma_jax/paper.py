@@ -406,13 +406,48 @@ def _devices(res: dict[str, Any]) -> str:
     return ", ".join(res.get("evaluated_on") or v.get("devices", [])[:1])
 
 
+# The physics check (SPEC §12): the clean conditions a run's policies fly again under the other physics
+PHYSICS_CHECK = ("none", *evaluate.CATEGORIES["random"])
+
+
+def physics_row(label: str, condition: str, own: np.ndarray, other: np.ndarray) -> dict[str, Any]:
+    """One run × condition of the physics check: the per-seed returns under the run's own physics [S] and the other
+    [S] (the same policies and episodes), their paired difference (other − own: mean, sample std, paired t-test;
+    p None without two seeds or without spread) and the spread across policy seeds of the own returns.
+    `within_seed_noise`: |mean difference| ≤ that spread (None without two seeds: no spread to compare with)."""
+    from scipy import stats
+
+    diff = other - own
+    p = float(stats.ttest_rel(other, own).pvalue) if len(diff) > 1 and np.ptp(diff) > 0 else None
+    spread = sample_std(own)
+    within = bool(abs(float(diff.mean())) <= spread) if np.isfinite(spread) else None
+    return {"method": label, "condition": condition, "seeds": len(own), "own_mean": float(own.mean()),
+            "other_mean": float(other.mean()), "diff": float(diff.mean()), "diff_std": sample_std(diff),
+            "paired_p": p, "seed_std": spread, "within_seed_noise": within, "max_abs_diff": float(np.abs(diff).max()),
+            "own_per_seed": own.tolist(), "other_per_seed": other.tolist()}
+
+
+def physics_rows(label: str, own: dict[str, list[float]], other: dict[str, list[float]]) -> list[dict[str, Any]]:
+    """A run's rows of the physics check from its per-seed returns by condition under each physics (what
+    `evaluate.evaluate_policies` returns on PHYSICS_CHECK): one per condition, then the random category (the mean
+    of the three random conditions, seed by seed, as `evaluate.summarize` makes it)."""
+    rows = []
+    for name, members in [*((n, (n,)) for n in PHYSICS_CHECK), ("random", evaluate.CATEGORIES["random"])]:
+        a, b = (np.mean([np.asarray(r[n], np.float64) for n in members], axis=0) for r in (own, other))
+        rows.append(physics_row(label, name, a, b))
+    return rows
+
+
 def physics_check_md(res: dict[str, Any]) -> str:
-    """The physics check's table (`reproduction.writers.write_physics_check`'s result)."""
+    """The physics check's table (`reproduction.writers.write_physics_check`'s result, or
+    experiments/physics_check.py's): the means to 4 decimals, the differences and spreads to 2 significant digits
+    (they are often below 1e-4)."""
     own, other = res["own_physics"], res["other_physics"]
 
-    def std4(x: float | None) -> str:  # the differences are small: one more digit than the tables'
-        return "–" if x is None or not np.isfinite(x) else f"{x:.4f}"
+    def g(x: float | None, sign: str = "") -> str:
+        return "–" if x is None or not np.isfinite(x) else f"{x:{sign}.2g}"
 
+    word = {True: "yes", False: "no", None: "–"}
     lines = [f"# The physics check: {res['controller']}-{res['task']} policies under {other} beside {own}", "",
              f"Each method's final policies, trained with `physics=\"{own}\"`, evaluated again under "
              f"`physics=\"{other}\"` on the same {res['episodes']} episodes per seed (evaluation seed "
@@ -422,8 +457,8 @@ def physics_check_md(res: dict[str, Any]) -> str:
              f"| method | condition | seeds | {own} | {other} | diff | paired p | seed std | within seed noise |",
              "|---|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['method']} | {r['condition']} | {r['seeds']} | {r['own_mean']:.4f} | {r['other_mean']:.4f} | "
-              f"{r['diff']:+.4f} ± {std4(r['diff_std'])} | {_p(r['paired_p'])} | {std4(r['seed_std'])} | "
-              f"{'yes' if r['within_seed_noise'] else 'no'} |" for r in res["rows"]]
+              f"{g(r['diff'], '+')} ± {g(r['diff_std'])} | {_p(r['paired_p'])} | {g(r['seed_std'])} | "
+              f"{word[r['within_seed_noise']]} |" for r in res["rows"]]
     return "\n".join(lines) + "\n"
 
 

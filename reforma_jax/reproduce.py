@@ -10,9 +10,10 @@ A plan of stages over one result store in DIR (`reforma_jax.store`):
             chosen one, which the evaluate and fig3 stages attack with (Table IV's rows: curves of their own, in
             its stage; Fig. 4's picture: the preset's budget)
   evaluate  Tables II–III's 13 conditions on every run; a unit is one policy seed × condition
-  physics   the first controller's hover policies of every method on the undisturbed and random conditions under
-            the other physics (mjx.step for the closed form), paired seed by seed with their own (DIR/tables/
-            physics_check.md|json: SPEC §12's check that the fast path trains policies that fly the reference)
+  physics   the first controller's hover policies of every method (the first task's, where --tasks leaves hover out)
+            on the undisturbed and random conditions under the other physics (mjx.step for the closed form), paired
+            seed by seed with their own (DIR/tables/physics_check.md|json: SPEC §12's check that the fast path
+            trains policies that fly the reference); `--only physics` trains what it needs and runs it alone
   tables    Tables II–III (DIR/tables/table2_hover*.md|json|png, table3_gate*…) beside the paper's values
   table4    ROLAH's herd size m × worst-k grid on hover: no disturbance, noiseX, learned α_train
   fig3      REFORMA vs REFORMA-n across α from 0 to 1.5 α_train (beyond the training range), both tasks
@@ -48,10 +49,10 @@ from pathlib import Path
 from typing import Any
 
 from reforma_jax import methods, runlog
+from reforma_jax.paper import PHYSICS_CHECK  # noqa: F401  (the physics stage's conditions)
 from reforma_jax.protocol import PRESETS, TABLE4_GRID, TASKS, Preset, preset_for  # noqa: F401
 from reforma_jax.reproduction.context import (  # noqa: F401  (the reproduction's API, as `reproduce.<name>`)
     ONLY,
-    PHYSICS_CHECK,
     STAGES,
     Context,
     Stopped,

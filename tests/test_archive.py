@@ -8,6 +8,7 @@ import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from reforma_jax import archive, evaluate, reproduce
@@ -118,27 +119,48 @@ def test_kept_results_survive_a_commit_and_a_fresh_clone(kept, tmp_path, capsys)
 
 
 def test_the_physics_check_flies_the_kept_policies_under_mjx(kept, tmp_path, capsys):
-    """--only physics from kept results: the run is not trained again; its own (rigid) units are the evaluate
-    stage's, found; the mjx units are new, on the same episodes; the table pairs them seed by seed; a second command
-    computes nothing."""
-    out, repo, _ = kept
+    """--only physics from kept results plans training and the stage alone: the run is not trained again; its own
+    (rigid) units are the evaluate stage's, found; the mjx units are new, on the same episodes; the table pairs them
+    seed by seed, the random row the three random conditions' mean; experiments/physics_check.py reads the same rows
+    from the same store; a second command computes nothing."""
+    import sys
+
+    out, repo, run = kept
     args = [*ARGS[:ARGS.index("--only")], "--only", "physics", *ARGS[ARGS.index("--only") + 2:]]
+    assert reproduce._stages("physics") == (("train", "physics", "report"), None)
     fresh = tmp_path / "fresh"
     capsys.readouterr()
     assert reproduce.main(["--out", str(fresh), "--kept", str(repo), *args]) == 0
     text = capsys.readouterr().out
-    assert _plan_rows(text)["train"] == (1, 0) and _plan_rows(text)["physics"] == (2, 2), text  # the run and the table
+    assert _plan_rows(text)["train"] == (1, 0) and _plan_rows(text)["physics"] == (2, 2), text  # the unit, the table
     # 4 conditions × 2 seeds under mjx; the rigid ones were kept
     assert re.search(r": 1 unit\(s\) computed, 8 new result\(s\) kept, [1-9]\d* found in the store", text), text
     res = json.loads((fresh / "tables" / "physics_check.json").read_text())
     assert (res["own_physics"], res["other_physics"], res["task"]) == ("rigid", "mjx", "hover")
     assert [r["condition"] for r in res["rows"]] == [*reproduce.PHYSICS_CHECK, "random"]
     (table,) = json.loads((out / "tables" / "table2_hover.json").read_text())["runs"]
-    for r in res["rows"][:-1]:
-        assert r["own_per_seed"] == table["conditions"][r["condition"]]["per_seed"], r["condition"]
+    for r in res["rows"]:
+        src = table["categories"] if r["condition"] == "random" else table["conditions"]
+        assert r["own_per_seed"] == pytest.approx(src[r["condition"]]["per_seed"], abs=1e-12), r["condition"]
         assert r["other_per_seed"] != r["own_per_seed"]  # another program: float32 differs in the last digits
+        assert r["diff"] == pytest.approx(np.mean(np.subtract(r["other_per_seed"], r["own_per_seed"])))
+    mjx_random = np.mean([r["other_per_seed"] for r in res["rows"][1:4]], axis=0)
+    assert res["rows"][-1]["other_per_seed"] == pytest.approx(mjx_random)
     assert all(abs(r["diff"]) < 5e-3 for r in res["rows"])  # the closed form is mjx.step to float32's reach
     assert "| ppo | random | 2 |" in (fresh / "tables" / "physics_check.md").read_text()
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import physics_check
+
+    sys.path.pop(0)
+    preset = reproduce.PRESETS["tiny"]
+    assert physics_check.main([str(repo / "policies" / run), "--episodes", str(preset.episodes), "--seed",
+                               str(preset.eval_seed), "--store", str(fresh / "store"),
+                               "--out", str(tmp_path / "script")]) == 0
+    (script,) = json.loads((tmp_path / "script.json").read_text())["runs"]
+    assert [(r["condition"], r["own_per_seed"], r["other_per_seed"]) for r in script["rows"]] == \
+        [(r["condition"], r["own_per_seed"], r["other_per_seed"]) for r in res["rows"]]
+
     assert reproduce.main(["--out", str(fresh), "--kept", str(repo), *args]) == 0
     assert re.search(r": 0 unit\(s\) computed, 0 new result\(s\) kept", capsys.readouterr().out)
 

@@ -41,22 +41,14 @@ def test_convergence_summary_takes_the_strongest_adversary_and_the_rule():
     assert s["adversary_spread_at_end"] == pytest.approx([0.05])
 
 
-def test_physics_check_pairs_seeds_and_reports_the_seed_noise():
-    """mjx − rigid per policy seed: its mean and sample std, the paired test, and the seed noise beside it."""
+def test_physics_check_script_names_bad_input():
+    """experiments/physics_check.py is the physics stage's computation (paper.physics_rows, tested in
+    tests/test_paper.py, and run on kept policies in tests/test_archive.py) for any runs: a run that is not there is
+    a one-line error and exit 2."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
     import physics_check
 
     sys.path.pop(0)
-    rigid, mjx = [0.80, 0.90, 0.70], [0.81, 0.90, 0.72]
-    c = physics_check.paired(rigid, mjx)
-    assert c["diff_mean"] == pytest.approx(0.01) and c["max_abs_diff"] == pytest.approx(0.02)
-    assert c["diff_std"] == pytest.approx(np.std([0.01, 0.0, 0.02], ddof=1))
-    assert c["seed_std"] == pytest.approx(0.1)  # sample std of 0.8, 0.9, 0.7
-    assert 0.0 < c["paired_p"] < 1.0
-    assert physics_check.paired([0.5], [0.5])["paired_p"] is None  # one seed: no test
-    md = physics_check.markdown({"runs": [{"task": "hover", "method": "ppo", "controller": "parity",
-                                           "conditions": {"none": c}}]})
-    assert "| hover/ppo/parity | none | 0.8000 | 0.8100 | +0.0100 ± 0.0100 |" in md
     assert physics_check.main(["/nonexistent/run"]) == 2
 
 

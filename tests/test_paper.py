@@ -238,24 +238,34 @@ def test_the_presets_table4_grid_is_the_papers():
 
 
 def test_the_physics_check_pairs_seeds_and_reads_noise_by_its_rule():
-    """The physics stage's row (reproduction.writers.physics_row): the paired difference other − own seed by seed, a
-    paired t-test, the own returns' spread across seeds (ddof = 1); within seed noise iff |mean diff| ≤ that spread;
-    the table prints each row with its rule."""
+    """The physics check's rows (paper.physics_row, physics_rows): the paired difference other − own seed by seed, a
+    paired t-test, the own returns' spread across seeds (ddof = 1); within seed noise iff |mean diff| ≤ that spread,
+    undecided with one seed; the random row is the seeds' mean of the three random conditions; the table prints
+    small differences in significant digits, each row with its rule."""
     from scipy import stats
-
-    from reforma_jax.reproduction.writers import physics_row
 
     own = np.array([0.80, 0.84, 0.78, 0.82])
     close = own + np.array([0.001, -0.002, 0.0015, 0.0])
-    r = physics_row("ppo", "none", own, close)
+    r = paper.physics_row("ppo", "none", own, close)
     assert r["diff"] == pytest.approx(np.mean(close - own))
-    assert r["diff_std"] == pytest.approx(np.std(close - own, ddof=1))
-    assert r["seed_std"] == pytest.approx(np.std(own, ddof=1)) and r["within_seed_noise"]
+    assert r["diff_std"] == pytest.approx(np.std(close - own, ddof=1)) and r["max_abs_diff"] == pytest.approx(0.002)
+    assert r["seed_std"] == pytest.approx(np.std(own, ddof=1)) and r["within_seed_noise"] is True
     assert r["paired_p"] == pytest.approx(stats.ttest_rel(close, own).pvalue)
-    far = physics_row("ppo", "none", own, own - 0.05)  # a shift larger than the seeds' spread (0.026)
-    assert not far["within_seed_noise"] and far["diff"] == pytest.approx(-0.05)
-    assert np.isnan(far["paired_p"])  # a constant difference: no t statistic
+    far = paper.physics_row("ppo", "none", own, own - 0.05)  # a shift larger than the seeds' spread (0.026)
+    assert far["within_seed_noise"] is False and far["diff"] == pytest.approx(-0.05)
+    assert far["paired_p"] is None  # a constant difference: no t statistic
+    one = paper.physics_row("ppo", "none", own[:1], close[:1])
+    assert one["within_seed_noise"] is None and one["paired_p"] is None  # one seed: no spread, no test
+
+    per = {n: (own + i / 100).tolist() for i, n in enumerate(paper.PHYSICS_CHECK)}
+    shifted = {n: (np.asarray(v) + 1e-5).tolist() for n, v in per.items()}
+    rows = paper.physics_rows("ppo", per, shifted)
+    assert [x["condition"] for x in rows] == [*paper.PHYSICS_CHECK, "random"]
+    random = np.mean([per[n] for n in ("randomX", "randomY", "randomZ")], axis=0)
+    assert rows[-1]["own_per_seed"] == pytest.approx(random) and rows[-1]["diff"] == pytest.approx(1e-5)
+
     md = paper.physics_check_md({"own_physics": "rigid", "other_physics": "mjx", "controller": "parity",
-                                 "task": "hover", "episodes": 8, "eval_seed": 1, "rows": [r, far]})
+                                 "task": "hover", "episodes": 8, "eval_seed": 1, "rows": [r, far, one, rows[-1]]})
     assert "| method | condition | seeds | rigid | mjx |" in md and "diff = mjx − rigid" in md
-    assert md.count("| ppo | none | 4 |") == 2 and "| yes |" in md and "| no |" in md
+    assert md.count("| ppo | none |") == 3 and "| yes |" in md and "| no |" in md and "| – |" in md
+    assert "| +1e-05 ± " in md  # not +0.0000: the differences are shown

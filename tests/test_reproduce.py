@@ -104,6 +104,26 @@ def _tiny_context(out, preset=None):
                              tasks=("hover",), store=reproduce.Store(out / "store"), methods=METHODS, backend="cpu")
 
 
+def test_the_physics_stage_checks_the_other_physics_of_the_first_controller_s_runs(tmp_path):
+    """The physics stage's plan, nothing run: the first controller's runs of hover (of the first task where --tasks
+    leaves hover out), every method, each checked under the other physics (rigid for runs trained on mjx.step); the
+    own and the other physics' clean programs and conditions estimated once per policy shape and run, so that a plan
+    with the evaluate stage counts only the other physics' here."""
+    def units(stages=("train", "physics", "report"), **kw):
+        ctx = dataclasses.replace(_tiny_context(tmp_path / str(len(kw))), **kw)
+        return [u for u in reproduce.plan(ctx, stages) if u.stage == "physics"]
+
+    got = units()
+    assert [u.name for u in got] == [f"parity-hover-{m}-rigid-and-other" for m in METHODS] + ["physics_check"]
+    assert [u.name for u in units(physics="mjx", tasks=("gate",), controllers=("cascade", "parity"))][:-1] == \
+        [f"cascade-gate-{m}-mjx-and-other" for m in METHODS]
+    rate = reproduce.RATES["cpu"]["eval_compile"]  # each method is a policy shape of its own (REFORMA-n's ρ too)
+    assert [u.compile for u in got[:-1]] == [2 * rate] * 3  # nothing else evaluates the own physics: both compile
+    with_evaluate = units(("train", "budgets", "evaluate", "physics", "report"))
+    assert [u.compile for u in with_evaluate[:-1]] == [rate] * 3  # the evaluate stage compiled the own physics'
+    assert all(0 < u.estimate < v.estimate for u, v in zip(with_evaluate[:-1], got, strict=False))
+
+
 def test_the_budgets_stage_sets_the_evaluation_s_budget_from_each_method_s_curve(paper_dir):
     """The budgets stage: a curve per run × α of the run's own policies, kept in the store under its determinants;
     DIR/tables/attack_budgets.* per (task, controller, α): each method's own budget and the largest; the evaluate

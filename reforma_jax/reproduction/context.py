@@ -19,15 +19,11 @@ from reforma_jax.store import Store, digest
 STAGES = ("train", "budgets", "evaluate", "physics", "tables", "table4", "fig3", "fig4", "report")
 
 
-# --only also takes a table or figure, which selects the stages it needs (and, for table2/3, its task); a stage that
-# attacks with the budgets stage's budgets (evaluate, fig3) always brings it
+# --only also takes a table, a figure or the physics check, which selects the stages it needs (and, for table2/3,
+# its task); a stage that attacks with the budgets stage's budgets (evaluate, fig3) always brings it
 ONLY = {"table2": ("train", "budgets", "evaluate", "tables"), "table3": ("train", "budgets", "evaluate", "tables"),
         "table4": ("table4",), "fig3": ("train", "budgets", "fig3"), "fig4": ("train", "fig4"),
         "physics": ("train", "physics")}
-
-# The physics check (SPEC §12): the conditions on which the first controller's hover policies are evaluated again
-# under the other physics (mjx.step for runs trained on the closed form), paired seed by seed with their own
-PHYSICS_CHECK = ("none", "randomX", "randomY", "randomZ")
 
 
 def device_of(backend: str, kind: str = "") -> str:
@@ -146,13 +142,17 @@ def table_runs(ctx: Context) -> dict[tuple[str, str, str], tuple[TrainConfig, Pa
 
 
 def other_physics(physics: str) -> str:
-    """The physics a run's policies are checked under: the other of PHYSICS (rigid ↔ mjx)."""
-    return "mjx" if physics == "rigid" else "rigid"
+    """The physics a run's policies are checked under: the other of sim.quadrotor.PHYSICS (rigid ↔ mjx)."""
+    from reforma_jax.sim.quadrotor import PHYSICS
+
+    (other,) = (p for p in PHYSICS if p != physics)
+    return other
 
 
 def physics_runs(ctx: Context) -> dict[tuple[str, str, str], tuple[TrainConfig, Path]]:
     """{(controller, task, method): (config, run dir)} the physics check evaluates: the first controller's hover
-    runs (the paper's environment with the default --controllers), every method; the first task without hover."""
+    runs (the paper's environment with the default --controllers), every method; where --tasks leaves hover out,
+    the first task's."""
     task = "hover" if "hover" in ctx.tasks else ctx.tasks[0]
     return {(ctx.controllers[0], task, m): run_of(ctx, ctx.controllers[0], task, m) for m in ctx.methods}
 

@@ -10,6 +10,7 @@ from reforma_jax.config import ALPHA_TRAIN, TrainConfig
 from reforma_jax.reproduction.context import (
     Context,
     Unit,
+    other_physics,
 )
 from reforma_jax.rl.attack import AttackBudget, alpha_key
 
@@ -73,6 +74,16 @@ def _train_estimate(ctx: Context, cfg: TrainConfig, shared: bool = False) -> tup
     return t + c, c
 
 
+def _clean_seconds(ctx: Context, cfg: TrainConfig) -> float:
+    """Seconds of one clean (fixed) condition for every seed of `cfg`: the preset's episodes of full length."""
+    return ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / _rates(ctx)["eval"]
+
+
+def _clean_program(cfg: TrainConfig, physics: str) -> tuple:
+    """The key in `ctx.counted` of a policy shape's clean evaluation program under `physics`."""
+    return ("clean", cfg.task, cfg.controller, physics, cfg.spec.adaptation, cfg.seeds)
+
+
 def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, float]], fixed: tuple[str, ...],
                    d: Path | None, budget: AttackBudget) -> tuple[float, float]:
     """(seconds, of which compiling): the conditions' run time, plus compiling their programs the first time the plan
@@ -87,25 +98,30 @@ def _eval_estimate(ctx: Context, cfg: TrainConfig, learned: list[tuple[str, floa
     programs = {(shape, b.at(a).iterations) for _, a in learned}
     new_programs = len(programs - ctx.counted)
     ctx.counted.update(programs)
+    if learned:  # the clean program compiles with the first attack's
+        ctx.counted.add(_clean_program(cfg, cfg.physics))
     new_fixed = [n for n in fixed if d is None or (d, n) not in ctx.counted]
     new_learned = [a for _, a in learned if d is None or (d, alpha_key(a)) not in ctx.counted]
     if d is not None:
         ctx.counted.update([(d, n) for n in fixed] + [(d, alpha_key(a)) for _, a in learned])
-    clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / r["eval"]
     c = r["eval_compile"] * new_programs
-    return len(new_fixed) * clean + sum(_attack_estimate(ctx, cfg, a, b) for a in new_learned) + c, c
+    return (len(new_fixed) * _clean_seconds(ctx, cfg) + sum(_attack_estimate(ctx, cfg, a, b) for a in new_learned)
+            + c), c
 
 
 def _physics_estimate(ctx: Context, cfg: TrainConfig, fixed: tuple[str, ...], d: Path) -> tuple[float, float]:
     """(seconds, of which compiling) of the physics check on run `d`: its clean conditions under the run's own physics
-    where no earlier unit of the plan evaluates them (the evaluate stage does), and under the other physics with its
-    own program per policy shape. "eval" is a mjx.step rate (above): the other physics of a closed-form run."""
-    own, _ = _eval_estimate(ctx, cfg, [], fixed, d, ctx.preset.budget)
-    clean = ctx.preset.episodes * cfg.task_config().max_steps * cfg.seeds / _rates(ctx)["eval"]
-    shape = ("physics", cfg.task, cfg.controller, cfg.physics, cfg.spec.adaptation, cfg.seeds)
-    c = 0.0 if shape in ctx.counted else _rates(ctx)["eval_compile"]
-    ctx.counted.add(shape)
-    return own + len(fixed) * clean + c, c
+    where no earlier unit of the plan evaluates them (the evaluate stage does) and under the other physics, each
+    physics' clean program compiled once per policy shape. "eval" is a mjx.step rate (above): the other physics of a
+    closed-form run."""
+    own = [n for n in fixed if (d, n) not in ctx.counted]
+    ctx.counted.update((d, n) for n in fixed)
+    t, c = (len(own) + len(fixed)) * _clean_seconds(ctx, cfg), 0.0
+    for physics, needed in ((cfg.physics, bool(own)), (other_physics(cfg.physics), True)):
+        if needed and _clean_program(cfg, physics) not in ctx.counted:
+            ctx.counted.add(_clean_program(cfg, physics))
+            c += _rates(ctx)["eval_compile"]
+    return t + c, c
 
 
 def _attack_estimate(ctx: Context, cfg: TrainConfig, alpha: float, budget: AttackBudget) -> float:

@@ -13,8 +13,8 @@ import numpy as np
 
 from reforma_jax import convergence, evaluate
 from reforma_jax.config import TrainConfig
+from reforma_jax.paper import PHYSICS_CHECK
 from reforma_jax.reproduction.context import (
-    PHYSICS_CHECK,
     Context,
     Stopped,
     Unit,
@@ -89,11 +89,13 @@ def _eval_kw(ctx: Context, fixed: tuple[str, ...], learned: list[tuple[str, floa
 
 
 def _conditions_done(ctx: Context, d: Path, fixed: tuple[str, ...], learned: list[tuple[str, float]],
-                     budget: AttackBudget) -> bool:
-    """Whether every unit of these conditions of run `d` is in the store (False while the run is not trained)."""
+                     budget: AttackBudget, physics: str | None = None) -> bool:
+    """Whether every unit of these conditions of run `d` is in the store (False while the run is not trained);
+    `physics`: under that physics instead of the run's own."""
     if not _finished(d):
         return False
     cfg, policies = evaluate.load_run(d)
+    cfg = cfg if physics is None else dataclasses.replace(cfg, physics=physics)
     return evaluate.pending_units(cfg.task_config(), policies, Store(ctx.store.root),
                                   **_eval_kw(ctx, fixed, learned, budget)) == 0
 
@@ -161,13 +163,12 @@ def physics_configs(cfg: TrainConfig) -> tuple[TrainConfig, TrainConfig]:
 
 def physics_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str) -> Unit:
     """The physics check of run `d` (SPEC §12): its policies on PHYSICS_CHECK's clean conditions under its own
-    physics (the evaluate stage's units, found) and under the other, on the same episodes, each a unit of the store."""
+    physics (the evaluate stage's units, where that stage ran) and under the other, on the same episodes, each a
+    unit of the store."""
     fixed, budget = PHYSICS_CHECK, ctx.preset.budget
 
-    def pending() -> int:
-        c, policies = evaluate.load_run(d)
-        return sum(evaluate.pending_units(x.task_config(), policies, Store(ctx.store.root),
-                                          **_eval_kw(ctx, fixed, [], budget)) for x in physics_configs(c))
+    def done() -> bool:
+        return all(_conditions_done(ctx, d, fixed, [], budget, physics=x.physics) for x in physics_configs(cfg))
 
     def run(_progress: Callable[[float], None]) -> None:
         c, policies = evaluate.load_run(d)
@@ -181,7 +182,7 @@ def physics_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str) -> Unit:
                 evaluate.prepare_evaluation(x.task_config(), policies, **_eval_kw(ctx, fixed, [], budget))
 
     t, c = _physics_estimate(ctx, cfg, fixed, d)
-    return Unit("physics", label, t, lambda: _finished(d) and pending() == 0, run, prepare=prepare, compile=c)
+    return Unit("physics", label, t, done, run, prepare=prepare, compile=c)
 
 
 @functools.lru_cache(maxsize=2)

@@ -15,7 +15,6 @@ import numpy as np
 from reforma_jax import convergence, evaluate, paper, runlog
 from reforma_jax.config import ALPHA_TRAIN
 from reforma_jax.reproduction.context import (
-    PHYSICS_CHECK,
     Context,
     _finished,
     fig3_conditions,
@@ -89,36 +88,16 @@ def write_suite_table(ctx: Context, controller: str, task: str) -> dict[str, Any
     return res
 
 
-def physics_row(method: str, condition: str, own: np.ndarray, other: np.ndarray) -> dict[str, Any]:
-    """One method × condition of the physics check: the per-seed returns under the run's own physics [S] and the
-    other [S] (the same policies and episodes), their paired difference (other − own: mean, sample std, paired
-    t-test) and the spread across policy seeds of the own returns; `within_seed_noise`: |mean difference| ≤ that
-    spread."""
-    from scipy import stats
-
-    diff = other - own
-    p = float(stats.ttest_rel(other, own).pvalue) if len(diff) > 1 and np.ptp(diff) > 0 else float("nan")
-    spread = sample_std(own)
-    return {"method": method, "condition": condition, "seeds": len(own), "own_mean": float(own.mean()),
-            "other_mean": float(other.mean()), "diff": float(diff.mean()), "diff_std": sample_std(diff),
-            "paired_p": p, "seed_std": spread,
-            "within_seed_noise": bool(np.isfinite(spread) and abs(float(diff.mean())) <= spread),
-            "own_per_seed": own.tolist(), "other_per_seed": other.tolist()}
-
-
 def write_physics_check(ctx: Context) -> dict[str, Any]:
     """DIR/tables/physics_check.json and .md (SPEC §12): every method's policies of `physics_runs`, evaluated under
-    their own physics and the other on PHYSICS_CHECK's conditions (and the random category: the mean of the three
-    random ones, seed by seed), paired seed by seed."""
+    their own physics and the other on `paper.PHYSICS_CHECK`'s conditions and the random category, paired seed by seed
+    (`paper.physics_rows`)."""
     rows, runs = [], physics_runs(ctx)
     for (_, _, m), (_, d) in runs.items():
         c, policies = evaluate.load_run(d)
-        own, other = (_evaluate(ctx, x, policies, PHYSICS_CHECK, [], ctx.store, ctx.preset.budget)
+        own, other = (_evaluate(ctx, x, policies, paper.PHYSICS_CHECK, [], ctx.store, ctx.preset.budget)
                       for x in physics_configs(c))
-        for name in (*PHYSICS_CHECK, "random"):
-            names = [n for n in PHYSICS_CHECK if n.startswith("random")] if name == "random" else [name]
-            a, b = (np.mean([np.asarray(r[n], np.float64) for n in names], axis=0) for r in (own, other))
-            rows.append(physics_row(m, name, a, b))
+        rows += paper.physics_rows(m, own, other)
     (c0, task, _), (cfg, _) = next(iter(runs.items()))
     own_p, other_p = (x.physics for x in physics_configs(cfg))
     res = {"artifact": "physics_check", "task": task, "controller": c0, "own_physics": own_p,

@@ -25,17 +25,15 @@ from typing import Any
 
 from reforma_jax import evaluate, paper, runlog
 from reforma_jax.checkpoint import CheckpointError
-from reforma_jax.reproduction.units import physics_configs
+from reforma_jax.reproduction.units import physics_configs, physics_returns
 from reforma_jax.store import Store
 
 
-def check_run(run_dir: Path, *, episodes: int, seed: int, store: Store, log: Any = print) -> dict[str, Any]:
+def check_run(run_dir: Path, *, episodes: int, seed: int, store: Store) -> dict[str, Any]:
     """One run's policies under both physics on `paper.PHYSICS_CHECK`: {"run", "task", "method", "controller",
     "own_physics", "other_physics", "seeds", "rows": `paper.physics_rows`}."""
     cfg, policies = evaluate.load_run(run_dir)
-    own, other = (evaluate.evaluate_policies(x.task_config(), policies, episodes=episodes, seed=seed,
-                                             fixed=paper.PHYSICS_CHECK, learned=None, store=store, log=log)
-                  for x in physics_configs(cfg))
+    own, other = physics_returns(cfg, policies, episodes=episodes, seed=seed, store=store)
     label = f"{cfg.task}/{cfg.method}/{cfg.controller}"
     return {"run": run_dir.name, "task": cfg.task, "method": cfg.method, "controller": cfg.controller,
             "own_physics": cfg.physics, "other_physics": physics_configs(cfg)[1].physics,

@@ -81,24 +81,17 @@ def child(args: argparse.Namespace) -> None:
     _timed(compilation_cache, "compress_executable", acc, "compress_s", on_call=raw.append)
     _timed(xla_cache, "_export_kept", acc, "export_s")
     _timed(jax.export.Exported, "serialize", acc, "export_serialize_s")  # within export_s
-    write = xla_cache.runlog.write_atomic  # the kept program's file: the writes that `_export_kept` makes
-    export_kept = xla_cache._export_kept
+    write = runlog.write_atomic  # as xla_cache calls it: the kept programs' files (*.jaxexport) are timed
 
-    def kept_write(*a, **k):
+    def timed_write(path, *a, **k):
         t = time.perf_counter()
         try:
-            return write(*a, **k)
+            return write(path, *a, **k)
         finally:
-            acc["export_write_s"] += time.perf_counter() - t
+            if str(path).endswith(".jaxexport"):
+                acc["export_write_s"] += time.perf_counter() - t
 
-    def export_with_timed_write(*a, **k):
-        xla_cache.runlog.write_atomic = kept_write
-        try:
-            return export_kept(*a, **k)
-        finally:
-            xla_cache.runlog.write_atomic = write
-
-    xla_cache._export_kept = export_with_timed_write
+    runlog.write_atomic = timed_write
     if args.zlib:  # what jax's cache does where zstandard is not installed
         compilation_cache.zstandard = None
         if hasattr(compilation_cache, "zstd"):

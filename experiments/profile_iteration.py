@@ -36,9 +36,8 @@ import jax
 
 from reforma_jax import methods
 from reforma_jax.config import build_config, parse_sets
-from reforma_jax.rl import herd, networks, ppo, rma, rollout
+from reforma_jax.rl import herd, ppo, rma, rollout
 from reforma_jax.runlog import versions, write_json
-from reforma_jax.tasks import history
 from reforma_jax.train import make_train, seed_keys_for
 from reforma_jax.training import phase1, phase2
 
@@ -62,22 +61,22 @@ def timed(fn: Any, *args: Any, repeats: int) -> dict[str, float]:
             "launch_sites": len(re.findall(r"\s(?:fusion|custom-call)\(", hlo))}
 
 
-def per_iteration(t: dict[str, float], cfg: Any) -> dict[str, float]:
-    """A chunk's times as times per iteration (a chunk is `iters_per_chunk` iterations in one program)."""
-    return {**t, **{k: t[k] / cfg.iters_per_chunk for k in ("ms", "ms_min", "ms_max")}}
+def per_iteration(t: dict[str, float], iterations: int) -> dict[str, float]:
+    """Times of a program that covers `iterations` iterations (a chunk: `iters_per_chunk`; the scoring, once every
+    `score_every`) as times per iteration."""
+    return {**t, **{k: t[k] / iterations for k in ("ms", "ms_min", "ms_max")}}
 
 
 def phase2_parts(cfg: Any, phase1_carry: Any, repeats: int) -> dict[str, dict[str, float]]:
     """Phase 2's iteration (a chunk over its iterations) and ρ's `unroll` Adam steps alone, over the seeds."""
     adapter = phase2.make_adapt(cfg)
     c2 = adapter.init_seeds(phase1_carry, jax.random.split(jax.random.key(2), cfg.seeds))
-    out = {"phase 2 iteration": per_iteration(timed(jax.vmap(adapter.chunk), c2, repeats=repeats), cfg)}
+    out = {"phase 2 iteration": per_iteration(timed(jax.vmap(adapter.chunk), c2, repeats=repeats), cfg.iters_per_chunk)}
 
     def rho_steps(c: Any) -> Any:  # one batch of windows and targets, as the iteration's first env step sees them
-        s, prot = c.env_state, c.protagonist
-        w = jax.vmap(history.window)(s.history, s.t)
-        z = networks.latent(prot, s.obs, s.priv, networks.side_input(prot, s.prev_state, s.last_ap))
-        step = lambda a, _: (rma.adapt_step(a, prot, w, z, cfg.spec.adaptation, cfg.adapt_lr)[0], None)  # noqa: E731
+        w, z = phase2.window_and_target(c)
+        step = lambda a, _: (rma.adapt_step(a, c.protagonist, w, z, cfg.spec.adaptation, cfg.adapt_lr)[0],  # noqa: E731
+                             None)
         return jax.lax.scan(step, c.adapt, None, length=cfg.unroll)[0]
 
     out["phase 2: ρ's Adam steps alone"] = timed(jax.vmap(rho_steps), c2, repeats=repeats)
@@ -97,7 +96,7 @@ def parts(cfg: Any, repeats: int) -> dict[str, dict[str, float]]:
 
     # the whole iteration as training runs it (the chunk over its iterations): what the parts below are measured against
     out = {"iteration (the chunk over its iterations)": per_iteration(timed(jax.vmap(trainer.chunk), carry,
-                                                                            repeats=repeats), cfg),
+                                                                            repeats=repeats), cfg.iters_per_chunk),
            "rollout": timed(jax.vmap(collect), carry, repeats=repeats)}
     _, tr, tr_adv, _ = jax.jit(jax.vmap(collect))(carry)
     solo = functools.partial(ppo.update, cfg=cfg.ppo)
@@ -123,10 +122,8 @@ def parts(cfg: Any, repeats: int) -> dict[str, dict[str, float]]:
     out["update herd"] = timed(jax.vmap(herd_alone), carry, tr_adv, repeats=repeats)
     out["updates in turn"] = timed(jax.vmap(in_turn), carry, tr, tr_adv, repeats=repeats)
     out["updates jointly"] = timed(jax.vmap(jointly), carry, tr, tr_adv, repeats=repeats)
-    s = timed(jax.vmap(score), carry, repeats=repeats)
-    out[f"score (every {cfg.score_every} iterations), per iteration"] = {**s, "ms": s["ms"] / cfg.score_every,
-                                                                       "ms_min": s["ms_min"] / cfg.score_every,
-                                                                       "ms_max": s["ms_max"] / cfg.score_every}
+    out[f"score (every {cfg.score_every} iterations), per iteration"] = per_iteration(
+        timed(jax.vmap(score), carry, repeats=repeats), cfg.score_every)
     return out
 
 

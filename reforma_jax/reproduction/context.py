@@ -14,6 +14,7 @@ from reforma_jax.config import ALPHA_TRAIN, TrainConfig, build_config
 from reforma_jax.protocol import Preset
 from reforma_jax.rl.herd import parse_worst_k
 from reforma_jax.rundir import RunDir
+from reforma_jax.sim.quadrotor import PHYSICS
 from reforma_jax.store import Store, digest
 
 STAGES = ("train", "budgets", "evaluate", "physics", "tables", "table4", "fig3", "fig4", "report")
@@ -143,8 +144,6 @@ def table_runs(ctx: Context) -> dict[tuple[str, str, str], tuple[TrainConfig, Pa
 
 def other_physics(physics: str) -> str:
     """The physics a run's policies are checked under: the other of sim.quadrotor.PHYSICS (rigid ↔ mjx)."""
-    from reforma_jax.sim.quadrotor import PHYSICS
-
     (other,) = (p for p in PHYSICS if p != physics)
     return other
 

@@ -161,6 +161,17 @@ def physics_configs(cfg: TrainConfig) -> tuple[TrainConfig, TrainConfig]:
     return cfg, dataclasses.replace(cfg, physics=other_physics(cfg.physics))
 
 
+def physics_returns(cfg: TrainConfig, policies: Any, *, episodes: int, seed: int,
+                    store: Store) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """Run `cfg`'s policies on PHYSICS_CHECK's clean conditions under its own physics and under the other
+    (`physics_configs`), on the same episodes, each policy seed × condition a unit of `store`: the two
+    `evaluate.evaluate_policies` results (per-seed returns by condition) that `paper.physics_rows` pairs."""
+    own, other = (evaluate.evaluate_policies(x.task_config(), policies, episodes=episodes, seed=seed,
+                                             fixed=PHYSICS_CHECK, learned=None, store=store, log=lambda *_: None)
+                  for x in physics_configs(cfg))
+    return own, other
+
+
 def physics_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str) -> Unit:
     """The physics check of run `d` (SPEC §12): its policies on PHYSICS_CHECK's clean conditions under its own
     physics (the evaluate stage's units, where that stage ran) and under the other, on the same episodes, each a
@@ -171,9 +182,8 @@ def physics_unit(ctx: Context, cfg: TrainConfig, d: Path, label: str) -> Unit:
         return all(_conditions_done(ctx, d, fixed, [], budget, physics=x.physics) for x in physics_configs(cfg))
 
     def run(_progress: Callable[[float], None]) -> None:
-        c, policies = evaluate.load_run(d)
-        for x in physics_configs(c):
-            _evaluate(ctx, x, policies, fixed, [], ctx.store, budget)
+        physics_returns(*evaluate.load_run(d), episodes=ctx.preset.episodes, seed=ctx.preset.eval_seed,
+                        store=ctx.store)
 
     def prepare() -> None:
         if _finished(d):

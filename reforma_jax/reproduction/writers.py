@@ -30,6 +30,7 @@ from reforma_jax.reproduction.units import (
     _evaluate,
     group_budgets,
     physics_configs,
+    physics_returns,
     suite_budget,
     table4_budget,
 )
@@ -94,10 +95,8 @@ def write_physics_check(ctx: Context) -> dict[str, Any]:
     (`paper.physics_rows`)."""
     rows, runs = [], physics_runs(ctx)
     for (_, _, m), (_, d) in runs.items():
-        c, policies = evaluate.load_run(d)
-        own, other = (_evaluate(ctx, x, policies, paper.PHYSICS_CHECK, [], ctx.store, ctx.preset.budget)
-                      for x in physics_configs(c))
-        rows += paper.physics_rows(m, own, other)
+        rows += paper.physics_rows(m, *physics_returns(*evaluate.load_run(d), episodes=ctx.preset.episodes,
+                                                       seed=ctx.preset.eval_seed, store=ctx.store))
     (c0, task, _), (cfg, _) = next(iter(runs.items()))
     own_p, other_p = (x.physics for x in physics_configs(cfg))
     res = {"artifact": "physics_check", "task": task, "controller": c0, "own_physics": own_p,

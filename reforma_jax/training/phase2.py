@@ -41,6 +41,13 @@ def deployment_policy(cfg: TrainConfig, carry: AdaptCarry) -> pol.Policy:
                       history_len=cfg.history_len)
 
 
+def window_and_target(c: AdaptCarry) -> tuple[jax.Array, jax.Array]:
+    """ρ's input and target at this env step: every env's history window [B, H, 24] and μ's z_t [B, latent]."""
+    s, prot = c.env_state, c.protagonist
+    w = jax.vmap(history.window)(s.history, s.t)
+    return w, networks.latent(prot, s.obs, s.priv, networks.side_input(prot, s.prev_state, s.last_ap))
+
+
 def make_adapt(cfg: TrainConfig, mesh: Any = None) -> Trainer:
     """Phase 2's programs for a REFORMA `cfg` on `mesh` (memoized like `make_train`). ρ is not a PPO learner: its
     chunk regresses ρ(history) onto μ's z_t by MSE with ρ's own Adam (`rma.adapt_step`, one step per env step)."""
@@ -71,8 +78,7 @@ def _make_adapt(cfg: TrainConfig, mesh: Any) -> Trainer:
         """One env step: ρ takes a supervised Adam step on MSE(ẑ_t, z_t) (no reward, no PPO) and the policy acts with
         its ẑ_t (DAgger)."""
         s, prot = c.env_state, c.protagonist
-        w = jax.vmap(history.window)(s.history, s.t)
-        z = networks.latent(prot, s.obs, s.priv, networks.side_input(prot, s.prev_state, s.last_ap))
+        w, z = window_and_target(c)
         adapt, loss, z_hat = rma.adapt_step(c.adapt, prot, w, z, variant, lr)
         action = networks.deterministic_action(prot, s.obs, z_hat)
         a_adv, _, _ = rollout.adversary_act(c.attackers, s.obs[:, :tasks.STATE_DIM], key)
